@@ -1,0 +1,111 @@
+"""The ``slungload`` command.
+
+Exit codes (CONTRACT.md): 0 success, 2 bad input (one line on stderr naming the file, the key and why),
+3 a flight aborted by a failsafe (log and metrics still written), 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Callable, NoReturn, Sequence
+
+from offboard import mission as mission_mod
+from offboard import preflight
+
+EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_FAILSAFE = 0, 1, 2, 3
+
+
+class BadInput(Exception):
+    """Input that the command refuses: one line for the user, exit 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its complaints on one line and exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"slungload: {message} (see slungload --help)", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _add_mission_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one mission key, dotted (VALUE parsed as TOML, a bare word as a string)")
+
+
+def load_checked(path: str | None, overrides: list[str], strict: bool = False,
+                 echo: Callable[[str], None] | None = None) -> tuple[mission_mod.Mission, preflight.Report]:
+    """Load and preflight a mission; raise BadInput on an error (or a warning when strict), print warnings."""
+    m = mission_mod.load(path, overrides)
+    report = preflight.check(m)
+    for finding in report.warnings:
+        print(f"warning: {m.source}: {finding.key}: {finding.reason}", file=sys.stderr)
+    if report.errors:
+        first = report.errors[0]
+        raise BadInput(f"{m.source}: {first.key}: {first.reason}")
+    if strict and report.warnings:
+        first = report.warnings[0]
+        raise BadInput(f"{m.source}: {first.key}: {first.reason} (--strict)")
+    return m, report
+
+
+def _format_figures(m: mission_mod.Mission, report: preflight.Report) -> list[str]:
+    f, c = report.figures, m.controller
+    rows = [
+        ("inf_t ||g(t)|| (14)", f"{f['inf_gravity_m_s2']:.3f} m/s^2"),
+        ("(6a) inf_t ||m p_*'' + m g e3 - w||", f"{f['inf_load_force_n']:.3f} N"),
+        ("(16c) inf_t ||g(t)|| - d_bound", f"{f['margin_16c_m_s2']:.3f} m/s^2"),
+        ("u_bar = kp sigma_p + kd sigma_d (Remark 7.2)", f"{f['u_bar_m_s2']:.3f} m/s^2"),
+        ("epsilon = inf ||g|| - (u_bar + d_hat_bound) (36)", f"{f['epsilon_m_s2']:.3f} m/s^2"),
+        ("beta < kd / (1 + kd^2 / (4 kp))", f"{c.beta:.3f} < {f['beta_bound']:.3f}"),
+        ("true sup ||d|| (11) vs d_bound < d_hat_bound", f"{f['true_d_norm_m_s2']:.3f} vs {c.d_bound} < {c.d_hat_bound}"),
+        ("true sup ||D|| (11) vs D_bound < D_hat_bound", f"{f['true_D_norm_m_s2']:.3f} vs {c.D_bound} < {c.D_hat_bound}"),
+        ("initial state off the constraint (2)", f"{f['initial_constraint_error']:.2e}"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return [f"  {k:<{width}}  {v}" for k, v in rows]
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    m, report = load_checked(args.mission, args.overrides, strict=args.strict)
+    print(f"mission {m.name!r} ({m.source}): {m.trajectory.kind}, {m.sim.duration_s:g} s, "
+          f"gain set {m.controller.gain_set!r}")
+    print("\n".join(_format_figures(m, report)))
+    print(f"OK: flyable ({len(report.warnings)} warning{'s' if len(report.warnings) != 1 else ''})")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="slungload", description="Slung-load flight control under unknown wind: check a "
+                     "mission, simulate it, fly it over MAVLink (SITL or a real autopilot), review the log.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = sub.add_parser("check", help="validate a mission without flying; print the figures the law depends on")
+    p.add_argument("mission", help="mission file (TOML)")
+    p.add_argument("--strict", action="store_true", help="treat warnings (broken assumptions) as errors")
+    _add_mission_options(p)
+    p.set_defaults(run=cmd_check)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``slungload`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.run(args))
+    except (mission_mod.MissionError, BadInput) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as exc:  # a defect: one line for the user, the traceback on request
+        if os.environ.get("SLUNGLOAD_DEBUG"):
+            raise
+        print(f"error: internal: {type(exc).__name__}: {exc} (set SLUNGLOAD_DEBUG=1 for the traceback)",
+              file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())
