@@ -39,14 +39,14 @@ def load_checked(path: str | None, overrides: list[str], strict: bool = False,
     """Load and preflight a mission; raise BadInput on an error (or a warning when strict), print warnings."""
     m = mission_mod.load(path, overrides)
     report = preflight.check(m)
-    for finding in report.warnings:
-        print(f"warning: {m.source}: {finding.key}: {finding.reason}", file=sys.stderr)
     if report.errors:
         first = report.errors[0]
         raise BadInput(f"{m.source}: {first.key}: {first.reason}")
     if strict and report.warnings:
         first = report.warnings[0]
         raise BadInput(f"{m.source}: {first.key}: {first.reason} (--strict)")
+    for finding in report.warnings:
+        print(f"warning: {m.source}: {finding.key}: {finding.reason}", file=sys.stderr)
     return m, report
 
 
