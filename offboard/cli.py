@@ -77,8 +77,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="slungload", description="Slung-load flight control under unknown wind: check a "
-                     "mission, simulate it, fly it over MAVLink (SITL or a real autopilot), review the log.")
+    parser = _Parser(prog="slungload", description="Offboard control of a slung load under unknown wind, "
+                     "after the paper's dynamic backstepping law.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("check", help="validate a mission without flying; print the figures the law depends on")
     p.add_argument("mission", help="mission file (TOML)")

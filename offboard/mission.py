@@ -103,7 +103,7 @@ class Dryden:
 
 @dataclass(frozen=True)
 class Wind:
-    model: str = key("constant", one_of("constant", "sinusoidal", "dryden"))
+    model: str = key("constant", one_of("constant", "sinusoidal", "dryden"), "constant forces, the paper's turning winds, or turbulence")
     vehicle_force_n: Vec3 = key((0.0, 0.0, 0.0), finite, "W, or its mean")
     load_force_n: Vec3 = key((0.0, 0.0, 0.0), finite, "w, or its mean")
     seed: int = key(0, non_negative, "seed of stochastic models")
@@ -113,12 +113,12 @@ class Wind:
 
 @dataclass(frozen=True)
 class Trajectory:
-    kind: str = key("lemniscate", one_of("hover", "circle", "lemniscate", "waypoints"))
-    period_s: float = key(12.0, positive)
-    radius_m: float = key(2.0, non_negative)
-    height_m: float = key(0.5, finite)
+    kind: str = key("lemniscate", one_of("hover", "circle", "lemniscate", "waypoints"), "the desired load path")
+    period_s: float = key(12.0, positive, "lemniscate and circle: one lap")
+    radius_m: float = key(2.0, non_negative, "r of the lemniscate and circle")
+    height_m: float = key(0.5, finite, "h: offset along the tilted plane's normal")
     tilt_deg: tuple[float, float] = key((25.0, 25.0), finite, "[a, b]: rotated by R1(a) R2(b)")
-    center_m: Vec3 = key((0.0, 0.0, 0.0), finite)
+    center_m: Vec3 = key((0.0, 0.0, 0.0), finite, "where the path is centred (hover: the point)")
     points_m: tuple[Vec3, ...] = key((), finite, "waypoints, ENU")
     times_s: tuple[float, ...] = key((), finite, "waypoint times, increasing")
 
@@ -178,12 +178,12 @@ class Controller:
 @dataclass(frozen=True)
 class Link:
     url: str = key("udpin:0.0.0.0:14540", doc="for --connect")
-    system_id: int = key(1, in_range(1, 255))
-    component_id: int = key(191, in_range(1, 255))
-    target_system: int = key(1, in_range(1, 255))
-    target_component: int = key(1, in_range(1, 255))
-    load_system: int = key(1, in_range(1, 255))
-    load_component: int = key(25, in_range(1, 255))
+    system_id: int = key(1, in_range(1, 255), "the app's own system id")
+    component_id: int = key(191, in_range(1, 255), "the app's own component id (onboard computer)")
+    target_system: int = key(1, in_range(1, 255), "the autopilot's system id")
+    target_component: int = key(1, in_range(1, 255), "the autopilot's component id")
+    load_system: int = key(1, in_range(1, 255), "system the load's ODOMETRY comes from")
+    load_component: int = key(25, in_range(1, 255), "component the load's ODOMETRY comes from")
     rate_hz: float = key(250.0, positive, "control loop rate")
     telemetry_timeout_s: float = key(0.1, positive, "no fresh state for this long: hold")
 
@@ -191,10 +191,10 @@ class Link:
 @dataclass(frozen=True)
 class Autopilot:
     offboard_loss_timeout_s: float = key(1.0, positive, "PX4 COM_OF_LOSS_T")
-    failsafe_action: str = key("hold", one_of("hold", "land"))
-    telemetry_hz: float = key(250.0, positive)
+    failsafe_action: str = key("hold", one_of("hold", "land"), "what the autopilot does on setpoint loss")
+    telemetry_hz: float = key(250.0, positive, "rate of state telemetry (and of lockstep physics)")
     accel_mass_kg: float = key(1.5, positive, "F = accel_mass_kg (a_sp - g), NED")
-    lockstep_timeout_s: float = key(0.5, positive)
+    lockstep_timeout_s: float = key(0.5, positive, "lockstep: wall time without a setpoint before running on")
     system_id: int = key(1, in_range(1, 255), "the emulated autopilot's system id")
     component_id: int = key(1, in_range(1, 255), "the emulated autopilot's component id")
     load_component_id: int = key(25, in_range(1, 255), "the component the load's ODOMETRY comes from")
@@ -209,7 +209,7 @@ class Plant:
     attitude_time_constant_s: float = key(0.0, non_negative, "first-order response of the attitude")
     position_noise_m: float = key(0.0, non_negative, "telemetry noise, standard deviation")
     velocity_noise_m_s: float = key(0.0, non_negative, "telemetry noise, standard deviation")
-    noise_seed: int = key(0, non_negative)
+    noise_seed: int = key(0, non_negative, "seed of the telemetry noise")
 
 
 @dataclass(frozen=True)
@@ -217,14 +217,14 @@ class Faults:
     loss_probability: float = key(0.0, probability, "each datagram dropped with this probability")
     delay_s: float = key(0.0, non_negative, "fixed delay of each datagram")
     jitter_s: float = key(0.0, non_negative, "uniform extra delay in [0, jitter_s]")
-    duplicate_probability: float = key(0.0, probability)
+    duplicate_probability: float = key(0.0, probability, "each datagram sent twice with this probability")
     reorder_probability: float = key(0.0, probability, "held back behind the next datagram")
-    seed: int = key(0, non_negative)
+    seed: int = key(0, non_negative, "seed of the fault injection")
 
 
 @dataclass(frozen=True)
 class Sim:
-    duration_s: float = key(60.0, positive)
+    duration_s: float = key(60.0, positive, "flight time from t = 0 (--duration overrides)")
     max_slack_s: float = key(1.0, non_negative, "slack for longer than this in all: abort (exit 3)")
     sample_hz: float = key(100.0, positive, "metrics' sample rate of the continuous-time sim")
 
@@ -233,7 +233,7 @@ class Sim:
 class Mission:
     vehicle: Vehicle
     load: Load
-    name: str = key("mission")
+    name: str = key("mission", doc="used in log names; default: the file's stem")
     wind: Wind = field(default_factory=Wind)
     trajectory: Trajectory = field(default_factory=Trajectory)
     initial: Initial = field(default_factory=Initial)
