@@ -1,0 +1,472 @@
+"""The bridge's physics: vehicle and load as two point masses joined by a cable that can go slack.
+
+Derived here from Newton's laws and the cable force (see docs/plant.md), independently of
+:mod:`offboard.model`; a test checks that the taut motion equals the paper's (4) with the tension (5).
+
+State layout, as everywhere in the package: ``z = (p, P, v, V)`` in R^12 (load position, vehicle position,
+load velocity, vehicle velocity), ENU, SI units. Inputs: ``u`` the force the vehicle applies (N), ``w`` the
+wind force on the load (N), ``W`` the wind force on the vehicle (N).
+
+Cable models:
+
+* ``hybrid`` -- taut while the tension is positive: the motion is (4)-(5). When the tension would drop to
+  zero or below, both bodies fly freely. When the distance comes back to l with the bodies separating, an
+  inelastic jerk (an impulse along the cable, momentum conserved) removes the separating radial velocity and
+  the cable is taut again if the tension is positive.
+* ``rigid`` -- always (4)-(5), whatever the sign of the tension (the paper's massless rigid link).
+
+The stepping API (:class:`Plant`) is what the bridge calls at a fixed period with zero-order-hold inputs;
+:func:`derivative` is the hybrid right-hand side for an offline ODE loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.integrate import ode, solve_ivp
+
+if TYPE_CHECKING:
+    from offboard.mission import Mission
+
+Array = NDArray[np.float64]
+GRAVITY_M_S2 = 9.81
+CABLE_MODELS = ("hybrid", "rigid")
+# A taut step whose tension at either end is below this margin (N) is re-integrated with event detection.
+EVENT_GUARD_N = 0.05
+# The cable goes slack when its tension drops below -TENSION_TOL_N (rounding-level: T = 0 exactly, as in a
+# common free fall, stays taut instead of chattering between the modes).
+TENSION_TOL_N = 1e-9
+# Transitions (slack/taut) allowed within one step before the rest of it is flown without events (Zeno guard).
+MAX_SEGMENTS_PER_STEP = 64
+
+
+class PlantError(ValueError):
+    """A parameter, state or input the plant cannot represent."""
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Physical constants and options of the simulated plant; the defaults are ideal (no lag, no limit).
+
+    Attributes
+    ----------
+    vehicle_mass_kg : float
+        M, kg.
+    load_mass_kg : float
+        m, kg.
+    cable_length_m : float
+        l, m.
+    gravity_m_s2 : float
+        g, m/s**2 (gravity is -g e3).
+    max_force_n : float
+        Norm limit of the vehicle's applied force, N (inf: none). The command is scaled onto the ball.
+    actuator_time_constant_s : float
+        First-order lag of the applied force toward the (limited) command, s (0: none).
+    cable_model : str
+        ``"hybrid"`` (taut or slack) or ``"rigid"`` (always (4), the tension may be negative).
+    constraint_rate_1_s : float
+        Baumgarte rate alpha of the taut constraint, 1/s: the cable length error e obeys
+        e'' + 2 alpha e' + alpha**2 e = 0 instead of e'' = 0; zero effect on the constraint itself.
+    rtol, atol : float
+        Tolerances of the ODE solvers.
+    """
+
+    vehicle_mass_kg: float
+    load_mass_kg: float
+    cable_length_m: float
+    gravity_m_s2: float = GRAVITY_M_S2
+    max_force_n: float = math.inf
+    actuator_time_constant_s: float = 0.0
+    cable_model: str = "hybrid"
+    constraint_rate_1_s: float = 10.0
+    rtol: float = 1e-10
+    atol: float = 1e-12
+
+    def __post_init__(self) -> None:
+        for name in ("vehicle_mass_kg", "load_mass_kg", "cable_length_m", "gravity_m_s2", "rtol", "atol"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise PlantError(f"{name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.max_force_n, (int, float)) and self.max_force_n > 0):
+            raise PlantError(f"max_force_n must be > 0 (inf: no limit), got {self.max_force_n!r}")
+        for name in ("actuator_time_constant_s", "constraint_rate_1_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise PlantError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.cable_model not in CABLE_MODELS:
+            raise PlantError(f"cable_model must be one of {CABLE_MODELS}, got {self.cable_model!r}")
+
+    @classmethod
+    def from_mission(cls, mission: "Mission") -> "PlantParams":
+        """The plant of a mission: [vehicle], [load] and the [plant] section's cable model, limit and lag."""
+        return cls(
+            vehicle_mass_kg=mission.vehicle.mass_kg,
+            load_mass_kg=mission.load.mass_kg,
+            cable_length_m=mission.load.cable_length_m,
+            max_force_n=mission.plant.max_force_n,
+            actuator_time_constant_s=mission.plant.actuator_time_constant_s,
+            cable_model=mission.plant.cable_model,
+        )
+
+
+# --- the physics, on plain floats (cheap inside the solvers' callbacks) -------------------------------------
+
+def _tension(y: Sequence[float], u: Sequence[float], w: Sequence[float], W: Sequence[float],
+             M: float, m: float, l: float, alpha: float) -> float:
+    """Cable tension (N) that keeps the taut constraint, derived in docs/plant.md.
+
+    With r = P - p, the cable force T r/|r| on the load and its opposite on the vehicle, Newton gives
+    r'' = (u + W)/M - w/m - T (1/m + 1/M) r/|r|. Requiring c = (|r|**2 - l**2)/2 to obey
+    c'' + 2 alpha c' + alpha**2 c = 0 (c'' = |r'|**2 + r.r'') fixes T; on c = c' = 0 it is (5).
+    """
+    rx, ry, rz = y[3] - y[0], y[4] - y[1], y[5] - y[2]
+    sx, sy, sz = y[9] - y[6], y[10] - y[7], y[11] - y[8]
+    ax, ay, az = (u[0] + W[0]) / M - w[0] / m, (u[1] + W[1]) / M - w[1] / m, (u[2] + W[2]) / M - w[2] / m
+    r2 = rx * rx + ry * ry + rz * rz
+    c = 0.5 * (r2 - l * l)
+    c_dot = rx * sx + ry * sy + rz * sz
+    radial = rx * ax + ry * ay + rz * az + sx * sx + sy * sy + sz * sz + 2.0 * alpha * c_dot + alpha * alpha * c
+    return m * M / (m + M) * radial / math.sqrt(r2)
+
+
+def _field(y: Sequence[float], u: Sequence[float], w: Sequence[float], W: Sequence[float], T: float,
+           M: float, m: float, g: float) -> list[float]:
+    """Newton's second law for both bodies with the cable force T along r/|r| (T = 0: free flight)."""
+    rx, ry, rz = y[3] - y[0], y[4] - y[1], y[5] - y[2]
+    k = T / math.sqrt(rx * rx + ry * ry + rz * rz)
+    return [y[6], y[7], y[8], y[9], y[10], y[11],
+            (k * rx + w[0]) / m, (k * ry + w[1]) / m, (k * rz + w[2]) / m - g,
+            (u[0] - k * rx + W[0]) / M, (u[1] - k * ry + W[1]) / M, (u[2] - k * rz + W[2]) / M - g]
+
+
+def _project(y: Sequence[float], M: float, m: float, l: float) -> tuple[list[float], float]:
+    """Put a state on |P - p| = l, (P - p).(V - v) = 0 keeping the centre of mass and the momentum.
+
+    The velocity part is exactly the inelastic jerk: the impulse J r/|r| on the load and -J r/|r| on the
+    vehicle, J = m M/(m + M) (radial relative velocity), removes the radial relative velocity. Returns the
+    projected state and J (N s; positive when the bodies were separating).
+    """
+    a, b = M / (m + M), m / (m + M)
+    rx, ry, rz = y[3] - y[0], y[4] - y[1], y[5] - y[2]
+    d = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if d == 0.0:
+        raise PlantError("the load and the vehicle are at the same point: the cable's direction is undefined")
+    nx, ny, nz = rx / d, ry / d, rz / d
+    cx, cy, cz = a * y[0] + b * y[3], a * y[1] + b * y[4], a * y[2] + b * y[5]
+    sx, sy, sz = y[9] - y[6], y[10] - y[7], y[11] - y[8]
+    vcx, vcy, vcz = a * y[6] + b * y[9], a * y[7] + b * y[10], a * y[8] + b * y[11]
+    s_n = sx * nx + sy * ny + sz * nz
+    sx, sy, sz = sx - s_n * nx, sy - s_n * ny, sz - s_n * nz
+    return [cx - a * l * nx, cy - a * l * ny, cz - a * l * nz, cx + b * l * nx, cy + b * l * ny, cz + b * l * nz,
+            vcx - a * sx, vcy - a * sy, vcz - a * sz, vcx + b * sx, vcy + b * sy, vcz + b * sz], m * a * s_n
+
+
+def _vec3(value: ArrayLike, name: str) -> list[float]:
+    out = value.tolist() if isinstance(value, np.ndarray) else [float(x) for x in value]  # type: ignore[union-attr]
+    if len(out) != 3 or not all(math.isfinite(x) for x in out):
+        raise PlantError(f"{name} must be 3 finite numbers, got {value!r}")
+    return out
+
+
+def _limited(force: list[float], limit: float) -> list[float]:
+    norm = math.sqrt(force[0] ** 2 + force[1] ** 2 + force[2] ** 2)
+    if norm <= limit:
+        return force
+    k = limit / norm
+    return [force[0] * k, force[1] * k, force[2] * k]
+
+
+# --- pure functions of a state -------------------------------------------------------------------------------
+
+def tension(params: PlantParams, z: ArrayLike, u: ArrayLike, w: ArrayLike, W: ArrayLike) -> float:
+    """The tension (N) the taut cable carries at state z with the applied force u and winds w, W.
+
+    On the constraint it is the paper's (5); off it, it includes the Baumgarte terms. In the hybrid model a
+    value <= 0 means the cable cannot be taut (it goes slack).
+    """
+    M, m, l = params.vehicle_mass_kg, params.load_mass_kg, params.cable_length_m
+    return _tension(np.asarray(z, dtype=float).tolist(), _vec3(u, "u"), _vec3(w, "w"), _vec3(W, "W"),
+                    M, m, l, params.constraint_rate_1_s)
+
+
+def is_taut(params: PlantParams, z: ArrayLike, u: ArrayLike, w: ArrayLike, W: ArrayLike,
+            length_tol_m: float = 1e-9) -> bool:
+    """The memoryless cable mode of :func:`derivative`: taut at full length with a positive tension
+    (always taut in the rigid model)."""
+    if params.cable_model == "rigid":
+        return True
+    y = np.asarray(z, dtype=float).tolist()
+    d = math.dist(y[0:3], y[3:6])
+    return d >= params.cable_length_m - length_tol_m and tension(params, z, u, w, W) > -TENSION_TOL_N
+
+
+def derivative(params: PlantParams, z: ArrayLike, u: ArrayLike, w: ArrayLike, W: ArrayLike) -> Array:
+    """The hybrid right-hand side dz/dt at state z for the applied force u and winds w, W (all ENU, SI).
+
+    Taut (see :func:`is_taut`): (4) with the tension of (5) plus Baumgarte terms that vanish on the
+    constraint. Slack: free flight of both bodies. The re-tensioning jerk is an impulse, not part of a
+    vector field: an offline loop that needs it integrates with :class:`Plant` (or detects |P - p| = l itself).
+    """
+    M, m, l, g = params.vehicle_mass_kg, params.load_mass_kg, params.cable_length_m, params.gravity_m_s2
+    y = np.asarray(z, dtype=float).tolist()
+    uu, ww, WW = _vec3(u, "u"), _vec3(w, "w"), _vec3(W, "W")
+    T = _tension(y, uu, ww, WW, M, m, l, params.constraint_rate_1_s) if is_taut(params, z, u, w, W) else 0.0
+    return np.array(_field(y, uu, ww, WW, T, M, m, g))
+
+
+# --- the stepping plant ---------------------------------------------------------------------------------------
+
+class Plant:
+    """Vehicle and slung load stepped at the bridge's period with zero-order-hold inputs.
+
+    ``step(dt, force, w, W)`` holds the commanded force and both winds for dt seconds. Taut steps use one
+    Dormand-Prince (5)4 solve (scipy's ``dopri5``, re-initialised per step) followed by the projection onto
+    the constraint; a step near a transition (tension within ``EVENT_GUARD_N`` of zero at either end, or
+    slack) is re-integrated with ``solve_ivp`` and terminal events (tension = 0 going down; |P - p| = l going
+    up), so transitions are located to the solver's tolerance.
+    """
+
+    def __init__(self, params: PlantParams) -> None:
+        self.params = params
+        self._M, self._m = params.vehicle_mass_kg, params.load_mass_kg
+        self._l, self._g = params.cable_length_m, params.gravity_m_s2
+        self._alpha, self._tau = params.constraint_rate_1_s, params.actuator_time_constant_s
+        self._rigid = params.cable_model == "rigid"
+        self._solver = ode(self._taut_rhs).set_integrator("dopri5", rtol=params.rtol, atol=params.atol,
+                                                          nsteps=10000)
+        # Inputs of the step being integrated: command, applied force at its start, its start time, winds.
+        self._u_cmd = [0.0, 0.0, 0.0]
+        self._u0 = [0.0, 0.0, 0.0]
+        self._t0 = 0.0
+        self._w = [0.0, 0.0, 0.0]
+        self._W = [0.0, 0.0, 0.0]
+        hover = (self._M + self._m) * self._g
+        self.reset((0.0, 0.0, 0.0), (0.0, 0.0, self._l), applied_force_enu_n=(0.0, 0.0, hover))
+
+    # state ------------------------------------------------------------------------------------------------
+    def reset(self, load_pos: ArrayLike, vehicle_pos: ArrayLike, load_vel: ArrayLike = (0.0, 0.0, 0.0),
+              vehicle_vel: ArrayLike = (0.0, 0.0, 0.0), applied_force_enu_n: ArrayLike | None = None,
+              length_tol_m: float = 1e-6) -> None:
+        """Set the state (ENU, m, m/s) and zero the clock and the slack time.
+
+        A distance within ``length_tol_m`` of l is put on the constraint (with the momentum-conserving
+        projection; in the hybrid model only when the bodies are not approaching each other, otherwise the
+        cable starts slack). Farther than l + tol is impossible. ``applied_force_enu_n`` is the actuator's
+        initial force (matters only with a lag); default the hover force (M + m) g e3.
+        """
+        y = _vec3(load_pos, "load_pos") + _vec3(vehicle_pos, "vehicle_pos") + _vec3(load_vel, "load_vel") \
+            + _vec3(vehicle_vel, "vehicle_vel")
+        d = math.dist(y[0:3], y[3:6])
+        if d > self._l + length_tol_m:
+            raise PlantError(f"the bodies are {d:.9g} m apart, farther than the cable's length {self._l:.9g} m")
+        approaching = sum((y[3 + i] - y[i]) * (y[9 + i] - y[6 + i]) for i in range(3)) < 0.0
+        self._slack = d < self._l - length_tol_m or (approaching and not self._rigid)
+        if not self._slack:
+            y, _ = _project(y, self._M, self._m, self._l)
+        hover = [0.0, 0.0, (self._M + self._m) * self._g]
+        self._u_applied = _vec3(applied_force_enu_n, "applied_force_enu_n") if applied_force_enu_n is not None \
+            else hover
+        self._y = y
+        self._time = 0.0
+        self._slack_time = 0.0
+        self._tension_n = 0.0 if self._slack else _tension(y, self._u_applied, self._w, self._W, self._M,
+                                                           self._m, self._l, self._alpha)
+        self._retensions = 0
+        self._last_impulse = 0.0
+
+    @property
+    def z(self) -> Array:
+        """The state (p, P, v, V), ENU, a copy."""
+        return np.array(self._y)
+
+    @property
+    def load_position_m(self) -> Array:
+        return np.array(self._y[0:3])
+
+    @property
+    def vehicle_position_m(self) -> Array:
+        return np.array(self._y[3:6])
+
+    @property
+    def load_velocity_m_s(self) -> Array:
+        return np.array(self._y[6:9])
+
+    @property
+    def vehicle_velocity_m_s(self) -> Array:
+        return np.array(self._y[9:12])
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since the last reset, s."""
+        return self._time
+
+    @property
+    def tension_n(self) -> float:
+        """True cable tension at the end of the last step, N (0 when slack; any sign in the rigid model)."""
+        return self._tension_n
+
+    @property
+    def slack(self) -> bool:
+        """Whether the cable is slack now (never in the rigid model)."""
+        return self._slack
+
+    @property
+    def slack_time_s(self) -> float:
+        """Accumulated slack time since the reset, s. Rigid model: the steps ending with a tension <= 0."""
+        return self._slack_time
+
+    @property
+    def cable_distance_m(self) -> float:
+        """|P - p|, m (l when taut)."""
+        return math.dist(self._y[0:3], self._y[3:6])
+
+    @property
+    def applied_force_n(self) -> Array:
+        """The force the actuators apply now (after the limit and the lag), ENU, N."""
+        return np.array(self._u_applied)
+
+    @property
+    def retension_count(self) -> int:
+        """Number of slack -> taut transitions since the reset."""
+        return self._retensions
+
+    @property
+    def last_impulse_n_s(self) -> float:
+        """Magnitude of the last re-tensioning jerk, N s (0 before any)."""
+        return self._last_impulse
+
+    def derivative(self, state: ArrayLike, force: ArrayLike, w: ArrayLike, W: ArrayLike) -> Array:
+        """The hybrid right-hand side of :func:`derivative` with this plant's parameters (pure)."""
+        return derivative(self.params, state, force, w, W)
+
+    # stepping ---------------------------------------------------------------------------------------------
+    def step(self, dt: float, force_enu_n: ArrayLike, wind_load_n: ArrayLike, wind_vehicle_n: ArrayLike) -> None:
+        """Advance dt seconds holding the commanded force (ENU, N) and the winds on the load and the vehicle."""
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise PlantError(f"dt must be a positive finite number, got {dt!r}")
+        self._u_cmd = _limited(_vec3(force_enu_n, "force_enu_n"), self.params.max_force_n)
+        self._w, self._W = _vec3(wind_load_n, "wind_load_n"), _vec3(wind_vehicle_n, "wind_vehicle_n")
+        self._u0 = self._u_applied
+        self._t0 = self._time
+        t1 = self._time + dt
+        if self._slack or not self._fast_taut_step(t1):
+            self._exact_steps(t1)
+        self._time = t1
+        self._u_applied = self._force_at(t1)
+        if self._slack:
+            self._tension_n = 0.0
+        else:
+            self._tension_n = self._tension_at(t1, self._y)
+            if self._rigid and self._tension_n <= 0.0:
+                self._slack_time += dt
+
+    def _force_at(self, t: float) -> list[float]:
+        """The applied force at time t within the step: the first-order lag's exact response."""
+        if self._tau == 0.0:
+            return self._u_cmd
+        k = math.exp(-(t - self._t0) / self._tau)
+        c, a = self._u_cmd, self._u0
+        return [c[0] + (a[0] - c[0]) * k, c[1] + (a[1] - c[1]) * k, c[2] + (a[2] - c[2]) * k]
+
+    def _tension_at(self, t: float, y: Sequence[float]) -> float:
+        return _tension(y, self._force_at(t), self._w, self._W, self._M, self._m, self._l, self._alpha)
+
+    def _taut_rhs(self, t: float, y: Array) -> list[float]:
+        yy = y.tolist()
+        u = self._force_at(t)
+        T = _tension(yy, u, self._w, self._W, self._M, self._m, self._l, self._alpha)
+        return _field(yy, u, self._w, self._W, T, self._M, self._m, self._g)
+
+    def _free_rhs(self, t: float, y: Array) -> list[float]:
+        return _field(y.tolist(), self._force_at(t), self._w, self._W, 0.0, self._M, self._m, self._g)
+
+    def _fast_taut_step(self, t1: float) -> bool:
+        """One dopri5 solve of the taut motion; False (state untouched) if the step may cross a transition."""
+        if not self._rigid and self._tension_at(self._t0, self._y) < EVENT_GUARD_N:
+            return False
+        solver = self._solver
+        solver.set_initial_value(self._y, self._t0)
+        y1 = solver.integrate(t1)
+        if not solver.successful():
+            return False
+        y1, _ = _project(y1.tolist(), self._M, self._m, self._l)
+        if not self._rigid and self._tension_at(t1, y1) < EVENT_GUARD_N:
+            return False
+        self._y = y1
+        return True
+
+    def _exact_steps(self, t1: float) -> None:
+        """Integrate to t1 in segments split at the transitions, with solve_ivp's terminal events.
+
+        A segment that starts on a boundary switches at once: taut with a tension <= 0 (the held force
+        jumped), or slack at full length (the jerk); not right after a switch (the state sits on the boundary then).
+        """
+        t, y, just_switched = self._t0, self._y, False
+        max_step = (t1 - t) / 8.0
+        for _ in range(MAX_SEGMENTS_PER_STEP):
+            if t >= t1:
+                break
+            if not self._rigid and not just_switched and self._on_boundary(t, y):
+                y, just_switched = self._transition(t, y), self._slack
+                continue
+            just_switched = False
+            rhs, event = (self._free_rhs, self._reach_event()) if self._slack else (self._taut_rhs,
+                                                                                     self._slack_event())
+            sol = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol, atol=self.params.atol,
+                            max_step=max_step, events=None if self._rigid else event)
+            if sol.status < 0:
+                raise PlantError(f"the ODE solver failed at t = {t:.6f} s: {sol.message}")
+            hit = sol.status == 1
+            t_end = float(sol.t_events[0][0]) if hit else t1
+            y = (sol.y_events[0][0] if hit else sol.y[:, -1]).tolist()
+            if self._slack:
+                self._slack_time += t_end - t
+            elif not hit:
+                y, _ = _project(y, self._M, self._m, self._l)
+            t = t_end
+            if hit:
+                y, just_switched = self._transition(t, y), self._slack
+        else:
+            rhs = self._free_rhs if self._slack else self._taut_rhs
+            y = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol, atol=self.params.atol).y[:, -1]
+            y = y.tolist()
+            if self._slack:
+                self._slack_time += t1 - t
+        self._y = y
+
+    def _on_boundary(self, t: float, y: list[float]) -> bool:
+        if self._slack:
+            return math.dist(y[0:3], y[3:6]) >= self._l * (1.0 - 1e-12)
+        return self._tension_at(t, y) <= -TENSION_TOL_N
+
+    def _transition(self, t: float, y: list[float]) -> list[float]:
+        """Switch the cable's mode at an event: taut -> slack at T = 0; at |P - p| = l the inelastic jerk,
+        then taut if the tension that keeps the constraint is positive."""
+        if not self._slack:
+            self._slack = True
+            return y
+        y, impulse = _project(y, self._M, self._m, self._l)
+        self._last_impulse = impulse
+        self._slack = self._tension_at(t, y) <= -TENSION_TOL_N
+        self._retensions += not self._slack
+        return y
+
+    def _slack_event(self) -> Callable[[float, Array], float]:
+        def event(t: float, y: Array) -> float:
+            return self._tension_at(t, y.tolist()) + TENSION_TOL_N
+
+        event.terminal, event.direction = True, -1.0  # type: ignore[attr-defined]
+        return event
+
+    def _reach_event(self) -> Callable[[float, Array], float]:
+        l2 = self._l * self._l
+
+        def event(t: float, y: Array) -> float:
+            return float((y[3] - y[0]) ** 2 + (y[4] - y[1]) ** 2 + (y[5] - y[2]) ** 2 - l2)
+
+        event.terminal, event.direction = True, 1.0  # type: ignore[attr-defined]
+        return event
