@@ -1,0 +1,74 @@
+"""Generate C for a CasADi Function once, compile it with gcc into a cache directory, load it back.
+
+The library is keyed by a hash of the generated source, so a changed law builds a new library and an
+unchanged one is reused across processes. Without a compiler (or when the build fails) the interpreted
+Function is used instead; :func:`compile_function` says which one it returned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+CACHE_ENV = "SLUNGLOAD_CACHE_DIR"
+
+
+class CompileError(RuntimeError):
+    """The C compiler is missing or failed on the generated source."""
+
+
+def cache_dir() -> Path:
+    """Where compiled laws live: $SLUNGLOAD_CACHE_DIR, else $XDG_CACHE_HOME/slungload, else ~/.cache/slungload."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "slungload"
+
+
+def compiler() -> str | None:
+    """The C compiler to use ($CC, else gcc), or None when none is on the PATH."""
+    return shutil.which(os.environ.get("CC", "gcc"))
+
+
+def build_library(function: ca.Function, directory: Path | None = None) -> Path:
+    """Generate C for ``function``, compile it with -O2 -shared -fPIC and return the library's path
+    (reused when a library of the same source is already cached). Raises CompileError."""
+    cc = compiler()
+    if cc is None:
+        raise CompileError("no C compiler on the PATH")
+    directory = directory or cache_dir()
+    with tempfile.TemporaryDirectory() as tmp:
+        source = Path(tmp) / f"{function.name()}.c"
+        generator = ca.CodeGenerator(source.name, {"with_header": False})
+        generator.add(function)
+        generator.generate(tmp + os.sep)
+        digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
+        library = directory / f"{function.name()}_{digest}.so"
+        if library.exists():
+            return library
+        directory.mkdir(parents=True, exist_ok=True)
+        partial = Path(tmp) / library.name
+        result = subprocess.run([cc, "-O2", "-shared", "-fPIC", str(source), "-o", str(partial), "-lm"],
+                                capture_output=True, text=True, check=False)
+        if result.returncode != 0:
+            raise CompileError(f"{cc} failed: {result.stderr.strip()[:500]}")
+        staged = directory / f".{library.name}.{os.getpid()}"
+        shutil.copyfile(partial, staged)
+        os.replace(staged, library)                 # atomic: concurrent builders never see half a file
+    return library
+
+
+def compile_function(function: ca.Function, directory: Path | None = None) -> tuple[ca.Function, bool]:
+    """The compiled ``function`` loaded with casadi.external, or the interpreted one where no compiler
+    exists or the build fails; the flag says whether it is compiled."""
+    try:
+        library = build_library(function, directory)
+    except (CompileError, OSError):
+        return function, False
+    return ca.external(function.name(), str(library)), True
