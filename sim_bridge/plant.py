@@ -204,6 +204,14 @@ def is_taut(params: PlantParams, z: ArrayLike, u: ArrayLike, w: ArrayLike, W: Ar
     return d >= params.cable_length_m - length_tol_m and tension(params, z, u, w, W) > -TENSION_TOL_N
 
 
+def project_onto_cable(params: PlantParams, z: ArrayLike) -> tuple[Array, float]:
+    """The state on |P - p| = l, (P - p).(V - v) = 0 with the same centre of mass and momentum, and the
+    impulse J (N s) of the inelastic jerk that removed the radial relative velocity (> 0: separating)."""
+    y, impulse = _project(np.asarray(z, dtype=float).tolist(), params.vehicle_mass_kg, params.load_mass_kg,
+                          params.cable_length_m)
+    return np.array(y), impulse
+
+
 def derivative(params: PlantParams, z: ArrayLike, u: ArrayLike, w: ArrayLike, W: ArrayLike) -> Array:
     """The hybrid right-hand side dz/dt at state z for the applied force u and winds w, W (all ENU, SI).
 
@@ -277,6 +285,7 @@ class Plant:
                                                            self._m, self._l, self._alpha)
         self._retensions = 0
         self._last_impulse = 0.0
+        self._drift_m = 0.0
 
     @property
     def z(self) -> Array:
@@ -323,6 +332,11 @@ class Plant:
     def cable_distance_m(self) -> float:
         """|P - p|, m (l when taut)."""
         return math.dist(self._y[0:3], self._y[3:6])
+
+    @property
+    def solver_drift_m(self) -> float:
+        """The cable length error the last taut dopri5 step left before its projection, m (a diagnostic)."""
+        return self._drift_m
 
     @property
     def applied_force_n(self) -> Array:
@@ -393,10 +407,12 @@ class Plant:
         y1 = solver.integrate(t1)
         if not solver.successful():
             return False
-        y1, _ = _project(y1.tolist(), self._M, self._m, self._l)
+        raw = y1.tolist()
+        y1, _ = _project(raw, self._M, self._m, self._l)
         if not self._rigid and self._tension_at(t1, y1) < EVENT_GUARD_N:
             return False
         self._y = y1
+        self._drift_m = abs(math.dist(raw[0:3], raw[3:6]) - self._l)
         return True
 
     def _exact_steps(self, t1: float) -> None:
@@ -426,7 +442,9 @@ class Plant:
             if self._slack:
                 self._slack_time += t_end - t
             elif not hit:
-                y, _ = _project(y, self._M, self._m, self._l)
+                raw = y
+                y, _ = _project(raw, self._M, self._m, self._l)
+                self._drift_m = abs(math.dist(raw[0:3], raw[3:6]) - self._l)
             t = t_end
             if hit:
                 y, just_switched = self._transition(t, y), self._slack
