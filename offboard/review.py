@@ -1,0 +1,363 @@
+"""Review of a flight log: the contract's metrics recomputed from the logged states, and the figures of a
+flight (like the paper's Fig. 7), one log at a time or several overlaid (sweeps of excitation, V_bar).
+
+The metrics come from the state channels alone (/state, /desired, /estimates, /tension, /link), never from
+the stored metrics or the metadata, through the same :func:`offboard.log.samples_from_columns` and
+:func:`offboard.metrics.compute_metrics` the flight used: they equal the flight's to the last bit (the log's
+JSON floats round-trip exactly), and they are the same on a copy of the log without its metadata.
+
+Figures (PNG, in ``plots_dir``):
+
+- ``path_3d.png``: the load's and the vehicle's paths in 3-D against the desired path (Fig. 7a, 7b), with
+  the cable drawn at a few instants.
+- ``error.png``: the load's position error ||p - p_*|| over time, log scale; with the mission known, also the
+  distance ||z - z_{*+}|| of the state to the equilibrium (7a) (Fig. 7c).
+- ``inputs.png``: the force u of (82), per ENU axis, against the equilibrium input u_{*+} of (7b) (Fig. 7d, 7e;
+  u_{*+} needs the mission's masses and winds: without them, u alone and a note).
+- ``tension.png``: the cable tension, the plant's and the controller's prediction, with slack intervals shaded.
+- ``estimates.png``: d_T, D_T, d_tau, D_tau per axis against the true d and D of (11) (Fig. 7f, 7g).
+- ``summary.png``: the 3-D path, the error, the inputs, the tension and the estimates on one page.
+- :func:`review_overlay` writes ``overlay_error.png`` and ``overlay_estimates.png`` (Fig. 7i, 7j).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from numpy.typing import NDArray  # noqa: E402
+
+from offboard.log import LogError, Columns, iter_topic, read_stream, samples_from_columns  # noqa: E402
+from offboard.metrics import compute_metrics  # noqa: E402
+
+Array = NDArray[np.float64]
+AXES = ("x (East)", "y (North)", "z (Up)")
+AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
+STYLE = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
+         "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 110, "savefig.dpi": 130}
+
+
+@dataclass(frozen=True)
+class FlightData:
+    """A log's channels as arrays over the /state records (N of them), for metrics and figures.
+
+    t (N,) s; z (N, 12) (p, P, v, V) ENU; jet (N, k+1, 3) the desired jet; u (N, 3) N, ENU; xi (N, 12) with
+    the layout (d_T, D_T, d_tau, D_tau); d_true, D_true (N, 3) NaN where unknown; tension_true,
+    tension_predicted (N,) N, NaN where unknown; slack (N,) bool; mission: the
+    mission table of the metadata, or None; name: the mission's name or the file's stem.
+    """
+
+    path: Path
+    columns: Columns
+    t: Array
+    z: Array
+    jet: Array
+    u: Array
+    xi: Array
+    d_true: Array
+    D_true: Array  # noqa: N815
+    tension_true: Array
+    tension_predicted: Array
+    slack: NDArray[np.bool_]
+    mission: dict[str, Any] | None
+    name: str
+    complete: bool
+
+
+def _by_time(rows: list[dict[str, Any]]) -> dict[float, dict[str, Any]]:
+    return {row["t"]: row for row in rows}
+
+
+def _vec_or_nan(value: list[float] | None) -> list[float]:
+    return [math.nan] * 3 if value is None else [math.nan if x is None else x for x in value]
+
+
+def load(log_path: str | Path) -> FlightData:
+    """Read a flight log (complete or truncated: a streaming read of every complete chunk)."""
+    path = Path(log_path)
+    found = read_stream(path)
+    topic = {name: list(iter_topic(found.messages, found.channels, name))
+             for name in ("/state", "/desired", "/control", "/estimates", "/tension", "/link")}
+    states = sorted(topic["/state"], key=lambda row: row["t"])
+    if not states:
+        raise LogError(f"{path}: no /state message (not a slungload flight log, or nothing survived)")
+    desired, control, estimates = (_by_time(topic[n]) for n in ("/desired", "/control", "/estimates"))
+    tension, link = _by_time(topic["/tension"]), _by_time(topic["/link"])
+    t = [row["t"] for row in states]
+    missing = [name for name, rows in (("/desired", desired), ("/estimates", estimates)) if any(tk not in rows for tk in t)]
+    if missing:
+        raise LogError(f"{path}: {', '.join(missing)} lack records for some /state times")
+    last = estimates[t[-1]]
+    xi_last = [x for key in ("d_T", "D_T", "d_tau", "D_tau") for x in last[key]]
+    columns = Columns(
+        t=t, wall_s=[row["wall_s"] for row in states], p=[row["p"] for row in states],
+        p_star=[desired[tk]["p_star"] for tk in t], xi_last=[math.nan if x is None else x for x in xi_last],
+        d_true=last["d_true"], D_true=last["D_true"],
+        tension={tk: (row["true_n"], row["slack"]) for tk, row in tension.items()},
+        link={tk: row for tk, row in link.items()})
+    empty = {"true_n": None, "predicted_n": None, "slack": None}
+    mission = next((json.loads(m.metadata["json"]) for m in found.metadata if m.name == "mission"), None)
+    name = str(mission.get("name", path.stem)) if isinstance(mission, dict) else path.stem
+    num = lambda v: math.nan if v is None else v  # noqa: E731
+    return FlightData(
+        path=path, columns=columns, t=np.array(t, dtype=float),
+        z=np.array([[num(x) for x in row["p"] + row["P"] + row["v"] + row["V"]] for row in states], dtype=float),
+        jet=np.array([[[num(x) for x in r] for r in desired[tk]["jet"]] for tk in t], dtype=float),
+        u=np.array([_vec_or_nan(control.get(tk, {}).get("u_enu_n")) for tk in t], dtype=float),
+        xi=np.array([[num(x) for k in ("d_T", "D_T", "d_tau", "D_tau") for x in estimates[tk][k]] for tk in t],
+                    dtype=float),
+        d_true=np.array([_vec_or_nan(estimates[tk]["d_true"]) for tk in t], dtype=float),
+        D_true=np.array([_vec_or_nan(estimates[tk]["D_true"]) for tk in t], dtype=float),
+        tension_true=np.array([num(tension.get(tk, empty)["true_n"]) for tk in t], dtype=float),
+        tension_predicted=np.array([num(tension.get(tk, empty)["predicted_n"]) for tk in t], dtype=float),
+        slack=np.array([bool(tension.get(tk, empty)["slack"]) for tk in t]),
+        mission=mission if isinstance(mission, dict) else None, name=name, complete=found.complete)
+
+
+def metrics_of(data: FlightData) -> dict[str, Any]:
+    """The contract's metrics from the logged states (wall_s: the wall clock stamped on the last record)."""
+    return compute_metrics(samples_from_columns(data.columns), wall_s=data.columns.wall_s[-1])
+
+
+# --------------------------------------------------------------------------------------------- equilibrium
+
+class _LoggedJet:
+    """The desired trajectory as the log recorded it: answers jet() at the logged times only."""
+
+    period_s = None
+
+    def __init__(self, t: Array, jet: Array) -> None:
+        self._t, self._jet = t, jet
+
+    def jet(self, t: Any, order: int = 5) -> Array:
+        index = np.searchsorted(self._t, np.asarray(t, dtype=float))
+        return np.moveaxis(self._jet[index, : order + 1, :], 0, -2)
+
+
+def equilibrium_of(data: FlightData) -> tuple[Array, Array] | str:
+    """(z_{*+}, u_{*+}) of (7) at the logged times, for the mission's plant and (mean) winds; or why not."""
+    if data.mission is None:
+        return "no mission metadata in the log"
+    try:
+        from offboard import flatness, mission as mission_mod, trajectory
+        from offboard.model import Params
+    except ImportError as exc:  # flatness is the lead's module; review still works without it
+        return f"offboard.flatness unavailable ({exc})"
+    try:
+        cfg = mission_mod.from_table(data.mission, str(data.path))
+    except ValueError as exc:
+        return f"mission metadata not valid: {exc}"
+    params = Params(cfg.vehicle.mass_kg, cfg.load.mass_kg, cfg.load.cable_length_m)
+    traj = _LoggedJet(data.t, data.jet) if data.jet.shape[1] >= 5 else trajectory.from_mission(cfg.trajectory)
+    z_star, u_star = flatness.equilibrium(traj, params, cfg.wind.load_force_n, cfg.wind.vehicle_force_n, data.t)
+    return np.asarray(z_star), np.asarray(u_star)
+
+
+# --------------------------------------------------------------------------------------------- figures
+
+def _draw_path(ax: Axes, data: FlightData) -> None:
+    p, P, p_star = data.z[:, 0:3], data.z[:, 3:6], data.jet[:, 0, :]
+    ax.plot(*p_star.T, color="tab:green", lw=2.0, alpha=0.8, label="desired $p_*$")
+    ax.plot(*p.T, color="tab:orange", lw=1.1, label="load $p$")
+    ax.plot(*P.T, color="tab:blue", lw=1.1, label="vehicle $P$")
+    for k in np.linspace(0, len(data.t) - 1, 9).astype(int):
+        ax.plot(*np.stack([p[k], P[k]]).T, color="0.35", lw=0.8)
+    ax.scatter(*p[0], color="tab:orange", marker="o", s=25)
+    ax.scatter(*P[0], color="tab:blue", marker="o", s=25, label="start")
+    points = np.concatenate([p, P, p_star])
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if points.size:
+        ax.set_box_aspect(np.maximum(np.ptp(points, axis=0), 0.1 * np.ptp(points, axis=0).max() + 1e-9))  # type: ignore[arg-type]
+    ax.set_xlabel("x East (m)")
+    ax.set_ylabel("y North (m)")
+    ax.set_zlabel("z Up (m)")  # type: ignore[attr-defined]
+    ax.legend(loc="upper left")
+    ax.set_title("Paths (grey: the cable)")
+
+
+def _draw_error(ax: Axes, data: FlightData, eq: tuple[Array, Array] | str) -> None:
+    error = np.linalg.norm(data.z[:, 0:3] - data.jet[:, 0, :], axis=1)
+    ax.semilogy(data.t, np.maximum(error, 1e-12), color="tab:orange", label=r"load $\|p - p_*\|$ (m)")
+    if not isinstance(eq, str):
+        ax.semilogy(data.t, np.maximum(np.linalg.norm(data.z - eq[0], axis=1), 1e-12), color="tab:purple", lw=1.0,
+                    label=r"state $\|z - z_{*+}\|$ (SI)")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("error")
+    ax.legend()
+    ax.set_title("Tracking error")
+
+
+def _draw_inputs(axes: Sequence[Axes], data: FlightData, eq: tuple[Array, Array] | str) -> None:
+    """u against u_{*+}: all three axes on one plot (one Axes given), or one axis per plot (three given)."""
+    for i in range(3):
+        ax = axes[i % len(axes)]
+        ax.plot(data.t, data.u[:, i], color=AXIS_COLORS[i], lw=1.1, label=f"$u$ {AXES[i]}")
+        if not isinstance(eq, str):
+            ax.plot(data.t, eq[1][:, i], color=AXIS_COLORS[i], lw=1.0, ls="--", alpha=0.9,
+                    label=None if len(axes) == 1 else r"$u_{*+}$ of (7b)")
+    for ax in axes:
+        ax.set_ylabel("force (N)")
+        if len(axes) == 1 and not isinstance(eq, str):
+            ax.plot([], [], color="0.3", ls="--", label=r"$u_{*+}$ of (7b)")
+        ax.legend(ncol=2, loc="upper right")
+    if isinstance(eq, str):
+        axes[-1].text(0.99, 0.02, f"$u_{{*+}}$ not drawn: {eq}", transform=axes[-1].transAxes, ha="right",
+                      va="bottom", fontsize=8, color="0.4")
+    axes[-1].set_xlabel("time t (s)")
+    axes[0].set_title("Force input (82) against the equilibrium input")
+
+
+def _shade_slack(ax: Axes, data: FlightData) -> None:
+    slack = data.slack | (np.isfinite(data.tension_true) & (data.tension_true <= 0))
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], slack.astype(int), [0]])))
+    for start, stop in zip(edges[::2], edges[1::2]):
+        ax.axvspan(data.t[start], data.t[min(stop, len(data.t) - 1)], color="tab:red", alpha=0.2, lw=0)
+
+
+def _draw_tension(ax: Axes, data: FlightData) -> None:
+    if np.any(np.isfinite(data.tension_true)):
+        ax.plot(data.t, data.tension_true, color="k", lw=1.1, label="true (plant)")
+    if np.any(np.isfinite(data.tension_predicted)):
+        ax.plot(data.t, data.tension_predicted, color="tab:cyan", lw=1.0, ls="--", label="predicted (5)")
+    _shade_slack(ax, data)
+    ax.axhline(0.0, color="tab:red", lw=0.8)
+    ax.fill_between([], [], color="tab:red", alpha=0.2, label="slack")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("tension T (N)")
+    ax.legend()
+    ax.set_title("Cable tension")
+
+
+def _draw_estimate(ax: Axes, data: FlightData, index: int, name: str, truth: Array, truth_name: str) -> None:
+    for i in range(3):
+        ax.plot(data.t, data.xi[:, 3 * index + i], color=AXIS_COLORS[i], lw=1.1, label=AXES[i][0])
+        if np.any(np.isfinite(truth[:, i])):
+            ax.plot(data.t, truth[:, i], color=AXIS_COLORS[i], lw=1.0, ls="--")
+    if np.any(np.isfinite(truth)):
+        ax.plot([], [], color="0.3", ls="--", label=f"true ${truth_name}$")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel(r"m/s$^2$")
+    ax.legend(ncol=2)
+    ax.set_title(f"estimate ${name}$")
+
+
+ESTIMATES = ((0, r"\hat d_T", "d"), (1, r"\hat D_T", "D"), (2, r"\hat d_\tau", "d"), (3, r"\hat D_\tau", "D"))
+
+
+def _draw_estimates(axes: Sequence[Axes], data: FlightData) -> None:
+    for ax, (index, name, truth_name) in zip(axes, ESTIMATES):
+        _draw_estimate(ax, data, index, name, data.d_true if truth_name == "d" else data.D_true, truth_name)
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def figures(data: FlightData, plots_dir: str | Path) -> list[Path]:
+    """Write the review figures of one flight (see the module docstring); return their paths."""
+    out = Path(plots_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    eq = equilibrium_of(data)
+    title = f"{data.name}: {data.path.name}" + ("" if data.complete else " (truncated)")
+    written = []
+    with plt.rc_context(STYLE):
+        fig = plt.figure(figsize=(7.5, 6.5), layout="constrained")
+        _draw_path(fig.add_subplot(projection="3d"), data)
+        fig.suptitle(title)
+        written.append(_save(fig, out / "path_3d.png"))
+        fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True, layout="constrained")
+        _draw_inputs(list(axes), data, eq)
+        fig.suptitle(title)
+        written.append(_save(fig, out / "inputs.png"))
+        for name, draw in (("error", lambda ax: _draw_error(ax, data, eq)),
+                           ("tension", lambda ax: _draw_tension(ax, data))):
+            fig, ax = plt.subplots(figsize=(8, 4), layout="constrained")
+            draw(ax)
+            fig.suptitle(title)
+            written.append(_save(fig, out / f"{name}.png"))
+        fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True, layout="constrained")
+        _draw_estimates(axes.ravel(), data)
+        fig.suptitle(f"{title}: disturbance estimates (solid) and truth (dashed)")
+        written.append(_save(fig, out / "estimates.png"))
+        written.append(summary(data, out / "summary.png", eq))
+    return written
+
+
+def summary(data: FlightData, png: str | Path, eq: tuple[Array, Array] | str | None = None) -> Path:
+    """One page: 3-D path, error, inputs, tension, and the four estimates (what `fly` puts beside its log)."""
+    eq = equilibrium_of(data) if eq is None else eq
+    with plt.rc_context(STYLE):
+        fig = plt.figure(figsize=(18, 10.5), layout="constrained")
+        grid = fig.add_gridspec(3, 5)
+        _draw_path(fig.add_subplot(grid[0:2, 0:2], projection="3d"), data)
+        _draw_error(fig.add_subplot(grid[0, 2:5]), data, eq)
+        _draw_inputs([fig.add_subplot(grid[1, 2:5])], data, eq)
+        _draw_tension(fig.add_subplot(grid[2, 0]), data)
+        _draw_estimates([fig.add_subplot(grid[2, k]) for k in range(1, 5)], data)
+        fig.suptitle(f"{data.name}: {data.path.name}" + ("" if data.complete else " (truncated)"), fontsize=13)
+        return _save(fig, Path(png))
+
+
+def review(log_path: str | Path, plots_dir: str | Path | None = None, metrics_out: str | Path | None = None) -> dict[str, Any]:
+    """The contract's metrics recomputed from a flight log's states; figures into plots_dir, metrics as JSON
+    into metrics_out (when given)."""
+    data = load(log_path)
+    metrics = metrics_of(data)
+    if metrics_out is not None:
+        Path(metrics_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(metrics_out).write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    if plots_dir is not None:
+        figures(data, plots_dir)
+    return metrics
+
+
+def _label(data: FlightData, names: list[str]) -> str:
+    return data.name if names.count(data.name) == 1 else f"{data.name} ({data.path.stem})"
+
+
+def review_overlay(log_paths: Sequence[str | Path], plots_dir: str | Path) -> list[Path]:
+    """Overlay several flights (a sweep): their error norms (log scale) and the errors of d_T and D_T against
+    the truth (Fig. 7i, 7j; the truth of each flight's own log). Returns the figures' paths."""
+    flights = [load(p) for p in log_paths]
+    names = [f.name for f in flights]
+    out = Path(plots_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    colors = plt.get_cmap("viridis")(np.linspace(0.0, 0.85, max(len(flights), 1)))
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(8, 4.5), layout="constrained")
+        for data, color in zip(flights, colors):
+            error = np.linalg.norm(data.z[:, 0:3] - data.jet[:, 0, :], axis=1)
+            ax.semilogy(data.t, np.maximum(error, 1e-12), color=color, lw=1.2, label=_label(data, names))
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel(r"load error $\|p - p_*\|$ (m)")
+        ax.set_title("Tracking error, overlaid")
+        ax.legend()
+        first = _save(fig, out / "overlay_error.png")
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharex=True, layout="constrained")
+        for data, color in zip(flights, colors):
+            for ax, index, truth, name in ((axes[0], 0, data.d_true, r"\hat d_T - d"),
+                                           (axes[1], 1, data.D_true, r"\hat D_T - D")):
+                gap = np.linalg.norm(data.xi[:, 3 * index: 3 * index + 3] - truth, axis=1)
+                if np.any(np.isfinite(gap)):
+                    ax.plot(data.t, gap, color=color, lw=1.2, label=_label(data, names))
+                ax.set_title(f"${name}$ (norm)")
+        for ax in axes:
+            ax.set_xlabel("time t (s)")
+            ax.set_ylabel(r"estimation error (m/s$^2$)")
+            ax.legend()
+        fig.suptitle("Disturbance estimates against the truth, overlaid")
+        second = _save(fig, out / "overlay_estimates.png")
+    return [first, second]
