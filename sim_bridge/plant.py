@@ -150,15 +150,15 @@ def _project(y: Sequence[float], M: float, m: float, l: float) -> tuple[list[flo
     vehicle, J = m M/(m + M) (radial relative velocity), removes the radial relative velocity. Returns the
     projected state and J (N s; positive when the bodies were separating).
     """
-    a, b = M / (m + M), m / (m + M)
+    a, b = M / (m + M), m / (m + M)  # the load sits a l below the centre of mass along the cable, the vehicle b l above
     rx, ry, rz = y[3] - y[0], y[4] - y[1], y[5] - y[2]
     d = math.sqrt(rx * rx + ry * ry + rz * rz)
     if d == 0.0:
         raise PlantError("the load and the vehicle are at the same point: the cable's direction is undefined")
     nx, ny, nz = rx / d, ry / d, rz / d
-    cx, cy, cz = a * y[0] + b * y[3], a * y[1] + b * y[4], a * y[2] + b * y[5]
+    cx, cy, cz = b * y[0] + a * y[3], b * y[1] + a * y[4], b * y[2] + a * y[5]
     sx, sy, sz = y[9] - y[6], y[10] - y[7], y[11] - y[8]
-    vcx, vcy, vcz = a * y[6] + b * y[9], a * y[7] + b * y[10], a * y[8] + b * y[11]
+    vcx, vcy, vcz = b * y[6] + a * y[9], b * y[7] + a * y[10], b * y[8] + a * y[11]
     s_n = sx * nx + sy * ny + sz * nz
     sx, sy, sz = sx - s_n * nx, sy - s_n * ny, sz - s_n * nz
     return [cx - a * l * nx, cy - a * l * ny, cz - a * l * nz, cx + b * l * nx, cy + b * l * ny, cz + b * l * nz,
@@ -450,8 +450,9 @@ class Plant:
                 y, just_switched = self._transition(t, y), self._slack
         else:
             rhs = self._free_rhs if self._slack else self._taut_rhs
-            y = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol, atol=self.params.atol).y[:, -1]
-            y = y.tolist()
+            sol = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol,
+                            atol=self.params.atol)
+            y = sol.y[:, -1].tolist()
             if self._slack:
                 self._slack_time += t1 - t
         self._y = y
