@@ -1,0 +1,57 @@
+"""``python -m sim_bridge [MISSION] (--listen URL | --connect URL) [--lockstep] [--duration S] [--set K=V]``.
+
+The bridge as its own process (what ``slungload sitl`` and ``slungload fly --sitl`` start). It prints one
+``{"sitl": "ready", "local": "HOST:PORT", ...}`` JSON line on stdout once its socket is bound (a port of 0
+in the URL picks a free one) and a ``{"sitl": "done", ...}`` line when it ends (SIGINT/SIGTERM, the end of
+``--duration`` seconds of flight, or its parent process gone). Exit codes: 0 done, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from offboard.mission import MissionError, load
+from sim_bridge.server import BridgeError, print_ready, serve
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge", description="The SITL bridge alone.")
+    parser.add_argument("mission", nargs="?", help="mission TOML (default: the embedded default)")
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--listen", metavar="udpin:HOST:PORT", help="wait for the peer's first packet")
+    where.add_argument("--connect", metavar="udpout:HOST:PORT", help="send first, as PX4 SITL does")
+    clock = parser.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true", help="step when the answering setpoint arrives")
+    clock.add_argument("--realtime", action="store_true", help="step on the wall clock (the default)")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of flight")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        mission = load(args.mission, args.set)
+    except MissionError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    import asyncio
+
+    ap = mission.autopilot
+    ready = print_ready({"remote": args.connect.split(":", 1)[1].lstrip("/") if args.connect else None,
+                         "lockstep": args.lockstep, "system_id": ap.system_id, "component_id": ap.component_id,
+                         "load_component_id": ap.load_component_id, "telemetry_hz": ap.telemetry_hz})
+    try:
+        summary = asyncio.run(serve(mission, args.listen, args.connect, args.lockstep, args.duration, ready,
+                                    watch_parent=True))
+    except BridgeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,602 @@
+"""An emulated autopilot that behaves like PX4 on the wire, flying the bridge's plant.
+
+What it does, in MAVLink terms (the facts are in the design notes on MAVLink):
+
+* HEARTBEAT at 1 Hz from (system_id, component_id): MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base_mode with
+  CUSTOM_MODE_ENABLED (and SAFETY_ARMED when armed), custom_mode = main << 16 | sub << 24. The load is a
+  second component (``autopilot.load_component_id``) with its own 1 Hz HEARTBEAT (MAV_TYPE_GENERIC,
+  MAV_AUTOPILOT_INVALID), its ODOMETRY and a WINCH_STATUS carrying the cable's length |P - p| and its true
+  tension (in kg of force, as the message defines it: tension_n / 9.81).
+* Telemetry at ``autopilot.telemetry_hz`` (each message's rate can be changed with SET_MESSAGE_INTERVAL):
+  LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ODOMETRY (frame LOCAL_NED, child BODY_FRD: the velocity is in
+  body axes), all stamped with the bridge's boot clock (time_boot_ms / time_usec). SYS_STATUS,
+  EXTENDED_SYS_STATE and SYSTEM_TIME at 1 Hz; HOME_POSITION and AUTOPILOT_VERSION on request
+  (MAV_CMD_REQUEST_MESSAGE 512, REQUEST_AUTOPILOT_CAPABILITIES 520, GET_HOME_POSITION 410). TIMESYNC
+  requests (tc1 = 0) are answered with tc1 = the boot clock in ns and ts1 echoed.
+* Commands (COMMAND_LONG or COMMAND_INT, each answered by COMMAND_ACK addressed to the sender): arm/disarm
+  (400), DO_SET_MODE (176; SET_MODE too, without an ack, as PX4): OFFBOARD (main 6) only while setpoints
+  stream at >= 2 Hz; AUTO.LOITER (4/3) holds the position; AUTO.LAND (4/6) descends at ``LAND_SPEED_M_S``.
+  Every rejection and every failsafe is also told in a STATUSTEXT.
+* Setpoints as PX4 takes them: SET_ATTITUDE_TARGET with the attitude and thrust_body (normalised per axis by
+  ``vehicle.max_thrust_n``; without THRUST_BODY_SET the collective thrust along -z body), and
+  SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED: accelerations map to the force
+  accel_mass_kg (a_sp - g); position/velocity targets go through the hold controller. FORCE_SET (512) is
+  refused unless ``autopilot.accept_force_setpoints`` (then afx, afy, afz are the force in N, NED).
+* Offboard loss (PX4's COM_OF_LOSS_T = ``autopilot.offboard_loss_timeout_s``): in OFFBOARD with no valid
+  setpoint for that long (boot clock), the ``autopilot.failsafe_action`` (hold or land) is taken.
+
+The vehicle's attitude follows its setpoint through a first-order response (slerp by 1 - exp(-dt/tau),
+tau = ``plant.attitude_time_constant_s``, 0 = at once); the world force is the body thrust rotated by the
+current attitude. For acceleration, force and hold/land commands the attitude setpoint is the one whose body
+-z axis points along the force, at the held heading, as a multirotor's attitude loop does.
+
+Clock and flight: the boot clock advances one step (1/telemetry_hz, rounded to a whole microsecond) per
+:meth:`Autopilot.tick`. The physics stays frozen at the mission's initial state until the vehicle is armed
+and in OFFBOARD for the first time; that moment is t = 0 (the COMMAND_ACK that completes it carries the
+boot time of t = 0 in ms in ``result_param2``; telemetry stamped T describes the state at
+t = T - that time). A disarm in flight is accepted (PX4 would refuse it without the force flag) and freezes
+the simulation where it is: the emulator models no ground or crash. Deviations from PX4 are named here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from offboard import frames, link
+from offboard.link import MAV, Codec
+from offboard.mission import Mission
+from sim_bridge import wind as wind_mod
+from sim_bridge.plant import Plant, PlantParams
+
+G = 9.81
+HOLD_KP_1_S2 = 2.0      # hold controller: a = kp (P_ref - P) + kd (V_ref - V), on the vehicle
+HOLD_KD_1_S = 2.5
+LAND_SPEED_M_S = 0.5
+STREAM_MIN_HZ = 2.0      # OFFBOARD needs setpoints at least this often (PX4)
+HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488000   # PX4 SITL's default home
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255            # "1.15.0, official release"
+
+MODE_OFFBOARD = (link.PX4_MAIN_OFFBOARD, 0)
+MODE_HOLD = (link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LOITER)
+MODE_LAND = (link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LAND)
+MODE_NAMES = {MODE_OFFBOARD: "OFFBOARD", MODE_HOLD: "HOLD", MODE_LAND: "LAND"}
+
+# Messages streamed by default: id -> default rate ("tel" = autopilot.telemetry_hz), per component kind.
+VEHICLE_STREAMS = {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "tel",
+                   MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+                   MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, MAV.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+                   MAV.MAVLINK_MSG_ID_HOME_POSITION: 0.0, MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0}
+LOAD_STREAMS = {MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_WINCH_STATUS: "tel"}
+NAN21 = [math.nan] + [0.0] * 20
+
+
+def _initial_state(mission: Mission) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(p, P, v, V) at t = 0, ENU: the mission's [initial], its defaults from the trajectory (p_*(0))."""
+    init = mission.initial
+    if init.load_position_m is None or init.load_velocity_m_s is None:
+        from offboard import trajectory
+
+        jet = trajectory.from_mission(mission.trajectory).jet(0.0, order=1)
+    p = np.array(init.load_position_m if init.load_position_m is not None else jet[0], dtype=float)
+    v = np.array(init.load_velocity_m_s if init.load_velocity_m_s is not None else jet[1], dtype=float)
+    P = np.array(init.vehicle_position_m, dtype=float) if init.vehicle_position_m is not None \
+        else p + np.array([0.0, 0.0, mission.load.cable_length_m])
+    V = np.array(init.vehicle_velocity_m_s, dtype=float) if init.vehicle_velocity_m_s is not None else v.copy()
+    return p, P, v, V
+
+
+def _matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method, the stable branch)."""
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    return q / np.linalg.norm(q) * (1.0 if q[0] >= 0 else -1.0)
+
+
+def tilt_attitude(force_ned_n: np.ndarray, yaw_ned_rad: float) -> np.ndarray:
+    """The attitude (FRD -> NED) whose body -z axis points along the force, at heading yaw (a multirotor's)."""
+    norm = float(np.linalg.norm(force_ned_n))
+    z_b = -force_ned_n / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
+    heading = np.array([math.cos(yaw_ned_rad), math.sin(yaw_ned_rad), 0.0])
+    y_b = np.cross(z_b, heading)
+    if np.linalg.norm(y_b) < 1e-9:  # thrust horizontal along the heading: any roll will do
+        y_b = np.array([-math.sin(yaw_ned_rad), math.cos(yaw_ned_rad), 0.0])
+    y_b /= np.linalg.norm(y_b)
+    return _matrix_to_quaternion(np.column_stack([np.cross(y_b, z_b), y_b, z_b]))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, fraction: float) -> np.ndarray:
+    """The rotation fraction of the way from q0 to q1 along the shorter arc."""
+    dot = float(np.dot(q0, q1))
+    if dot < 0.0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + fraction * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = math.acos(dot)
+    return (math.sin((1 - fraction) * theta) * q0 + math.sin(fraction * theta) * q1) / math.sin(theta)
+
+
+@dataclass
+class Command:
+    """The vehicle's current setpoint: a body thrust at an attitude (thrust_body) or a world force."""
+
+    q_wxyz: np.ndarray | None = None       # attitude setpoint, FRD -> NED
+    thrust_body: np.ndarray | None = None  # normalised, FRD
+    force_ned_n: np.ndarray | None = None  # world force (acceleration and force setpoints)
+    position_ned_m: np.ndarray | None = None   # position/velocity targets through the hold controller
+    velocity_ned_m_s: np.ndarray | None = None
+
+
+class Autopilot:
+    """The emulated PX4 and its plant; the server feeds it messages and calls :meth:`tick` once per step.
+
+    Every method returns the frames to send (bytes, already packed from the right component).
+    """
+
+    def __init__(self, mission: Mission, noise_rng: np.random.Generator | None = None) -> None:
+        ap = mission.autopilot
+        self.mission = mission
+        self.step_us = max(1, round(1e6 / ap.telemetry_hz))
+        self.dt = self.step_us * 1e-6
+        self.k = 0
+        self.vehicle_codec = Codec(ap.system_id, ap.component_id)
+        self.load_codec = Codec(ap.system_id, ap.load_component_id)
+        self.plant = Plant(PlantParams.from_mission(mission))
+        self.wind = wind_mod.from_mission(mission)
+        p, P, v, V = _initial_state(mission)
+        self.plant.reset(p, P, v, V)
+        self.home_ned = frames.enu_to_ned(P)
+        self.yaw_ned = frames.yaw_enu_to_ned(math.radians(mission.vehicle.yaw_deg))
+        self.q = link.level_attitude(mission.vehicle.yaw_deg)
+        self.rng = noise_rng if noise_rng is not None else np.random.default_rng(mission.plant.noise_seed)
+        self.armed = False
+        self.mode = MODE_HOLD
+        self.t0_k: int | None = None            # step of t = 0 (the first armed OFFBOARD)
+        self.frozen = False                      # disarmed in flight
+        self.command = Command()
+        self.hold_ned: np.ndarray | None = None  # hold/land reference position
+        self.setpoint_times_us: deque[int] = deque(maxlen=2)
+        self.setpoint_stamp_ms = -1              # time_boot_ms of the latest valid setpoint
+        self.telemetry_stamp_ms = -1             # time_boot_ms of the latest vehicle telemetry sent
+        self.failsafe: str | None = None
+        self.accepted_setpoints = 0
+        self._refusals: dict[str, int] = {}      # reason -> boot us of its last STATUSTEXT (rate limit)
+        self._periods = {"vehicle": self._default_periods(VEHICLE_STREAMS),
+                         "load": self._default_periods(LOAD_STREAMS)}
+        self._out: list[bytes] = []
+
+    # ---- clock -----------------------------------------------------------------------------------------------
+    @property
+    def boot_us(self) -> int:
+        return self.k * self.step_us
+
+    @property
+    def boot_ms(self) -> int:
+        return self.boot_us // 1000
+
+    @property
+    def flying(self) -> bool:
+        return self.t0_k is not None and not self.frozen
+
+    @property
+    def time_s(self) -> float:
+        """Flight time t (0 until the flight starts)."""
+        return 0.0 if self.t0_k is None else (self.k - self.t0_k) * self.dt
+
+    @property
+    def mode_name(self) -> str:
+        return MODE_NAMES.get(self.mode, f"{self.mode[0]}/{self.mode[1]}")
+
+    @property
+    def t0_boot_ms(self) -> int | None:
+        return None if self.t0_k is None else (self.t0_k * self.step_us) // 1000
+
+    def awaiting_setpoint(self) -> bool:
+        """Lockstep gate: flying in OFFBOARD and no setpoint yet answers the latest telemetry's stamp."""
+        return (self.flying and self.armed and self.mode == MODE_OFFBOARD
+                and self.setpoint_stamp_ms < self.telemetry_stamp_ms)
+
+    def _default_periods(self, streams: dict[int, object]) -> dict[int, int]:
+        steps_per_s = 1e6 / self.step_us
+        periods = {}
+        for msg_id, rate in streams.items():
+            hz = self.mission.autopilot.telemetry_hz if rate == "tel" else float(rate)  # type: ignore[arg-type]
+            periods[msg_id] = 0 if hz <= 0 else max(1, round(steps_per_s / hz))
+        return periods
+
+    # ---- output helpers --------------------------------------------------------------------------------------
+    def _send(self, msg: MAV.MAVLink_message, load: bool = False) -> None:
+        self._out.append(msg.pack(self.load_codec if load else self.vehicle_codec))
+
+    def drain(self) -> list[bytes]:
+        out, self._out = self._out, []
+        return out
+
+    def statustext(self, text: str, severity: int = MAV.MAV_SEVERITY_WARNING) -> None:
+        self._send(MAV.MAVLink_statustext_message(severity, text[:50].encode()))
+
+    def _refuse(self, reason: str, text: str) -> None:
+        """STATUSTEXT for a refused setpoint, at most once a second per reason (setpoints come at 250 Hz)."""
+        last = self._refusals.get(reason)
+        if last is None or self.boot_us - last >= 1_000_000:
+            self._refusals[reason] = self.boot_us
+            self.statustext(text)
+
+    def _ack(self, msg: MAV.MAVLink_message, result: int, load: bool = False, param2: int = 0) -> None:
+        self._send(MAV.MAVLink_command_ack_message(msg.command, result, 0, param2, msg.get_srcSystem(),
+                                                   msg.get_srcComponent()), load)
+
+    # ---- incoming --------------------------------------------------------------------------------------------
+    def handle(self, msg: MAV.MAVLink_message) -> list[bytes]:
+        """Take one received message; return the frames it causes."""
+        kind = msg.get_type()
+        handler = {"COMMAND_LONG": self._on_command, "COMMAND_INT": self._on_command,
+                   "SET_ATTITUDE_TARGET": self._on_attitude_target,
+                   "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
+                   "SET_MODE": self._on_set_mode, "TIMESYNC": self._on_timesync}.get(kind)
+        if handler is not None:
+            handler(msg)
+        return self.drain()
+
+    def _for_vehicle(self, target_system: int, target_component: int) -> bool:
+        ap = self.mission.autopilot
+        return target_system in (0, ap.system_id) and target_component in (0, ap.component_id)
+
+    def _on_timesync(self, msg: MAV.MAVLink_message) -> None:
+        if msg.tc1 == 0:
+            self._send(MAV.MAVLink_timesync_message(self.boot_us * 1000, msg.ts1))
+
+    def _on_set_mode(self, msg: MAV.MAVLink_message) -> None:
+        if msg.target_system in (0, self.mission.autopilot.system_id):
+            self._set_mode(msg.base_mode, (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
+
+    def _on_command(self, msg: MAV.MAVLink_message) -> None:
+        ap = self.mission.autopilot
+        if msg.target_system not in (0, ap.system_id):
+            return
+        to_load = msg.target_component == ap.load_component_id
+        if not (to_load or msg.target_component in (0, ap.component_id)):
+            return
+        command = msg.command
+        if command == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._ack(msg, self._set_interval(int(msg.param1), msg.param2, msg.target_component), to_load)
+        elif command == MAV.MAV_CMD_REQUEST_MESSAGE:
+            self._request_message(msg, int(msg.param1), to_load)
+        elif to_load:
+            self._ack(msg, MAV.MAV_RESULT_UNSUPPORTED, True)
+        elif command == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(msg, MAV.MAV_RESULT_ACCEPTED)
+            self._send(self._autopilot_version())
+        elif command == MAV.MAV_CMD_GET_HOME_POSITION:
+            self._ack(msg, MAV.MAV_RESULT_ACCEPTED)
+            self._send(self._home_position())
+        elif command == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._arm(msg)
+        elif command == MAV.MAV_CMD_DO_SET_MODE:
+            result = self._set_mode(int(msg.param1), int(msg.param2), int(msg.param3))
+            self._ack(msg, result, param2=(self.t0_boot_ms or 0) if result == MAV.MAV_RESULT_ACCEPTED else 0)
+        else:
+            self._ack(msg, MAV.MAV_RESULT_UNSUPPORTED)
+            self.statustext(f"command {command} not supported")
+
+    def _arm(self, msg: MAV.MAVLink_message) -> None:
+        if msg.param1 >= 0.5:
+            self.armed = True
+            self._maybe_start()
+            self._ack(msg, MAV.MAV_RESULT_ACCEPTED, param2=self.t0_boot_ms or 0)
+            return
+        if self.flying:
+            self.frozen = True
+            self.statustext("disarmed in flight: simulation frozen", MAV.MAV_SEVERITY_CRITICAL)
+        self.armed = False
+        self._ack(msg, MAV.MAV_RESULT_ACCEPTED)
+
+    def _set_mode(self, base_mode: int, main: int, sub: int) -> int:
+        if not base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self.statustext("mode change refused: base mode without custom mode")
+            return MAV.MAV_RESULT_DENIED
+        mode = (main, sub)
+        if mode == MODE_OFFBOARD:
+            if not self.streaming():
+                self.statustext("offboard refused: no setpoint stream (>= 2 Hz)")
+                return MAV.MAV_RESULT_DENIED
+            self.mode, self.failsafe = mode, None
+            self._maybe_start()
+            return MAV.MAV_RESULT_ACCEPTED
+        if mode in (MODE_HOLD, MODE_LAND):
+            self._enter(mode)
+            return MAV.MAV_RESULT_ACCEPTED
+        self.statustext(f"mode {main}/{sub} not supported (OFFBOARD, HOLD, LAND)")
+        return MAV.MAV_RESULT_UNSUPPORTED
+
+    def _enter(self, mode: tuple[int, int]) -> None:
+        self.mode = mode
+        self.hold_ned = frames.enu_to_ned(self.plant.vehicle_position_m)
+
+    def _maybe_start(self) -> None:
+        if self.t0_k is None and self.armed and self.mode == MODE_OFFBOARD:
+            self.t0_k = self.k
+            self.statustext(f"offboard flight started, t = 0 at {self.t0_boot_ms} ms", MAV.MAV_SEVERITY_INFO)
+
+    def _set_interval(self, msg_id: int, interval_us: float, target_component: int) -> int:
+        kinds = [kind for kind, periods in self._periods.items() if msg_id in periods
+                 and (target_component == 0 or (kind == "load") == (target_component
+                                                                     == self.mission.autopilot.load_component_id))]
+        if not kinds:
+            return MAV.MAV_RESULT_UNSUPPORTED
+        for kind in kinds:
+            if interval_us < 0:
+                period = 0
+            elif interval_us == 0:
+                period = self._default_periods(VEHICLE_STREAMS if kind == "vehicle" else LOAD_STREAMS)[msg_id]
+            else:
+                period = max(1, round(interval_us / self.step_us))
+            self._periods[kind][msg_id] = period
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def _request_message(self, msg: MAV.MAVLink_message, msg_id: int, to_load: bool) -> None:
+        build = self._builders(load=to_load).get(msg_id)
+        if build is None:
+            self._ack(msg, MAV.MAV_RESULT_UNSUPPORTED, to_load)
+            return
+        self._ack(msg, MAV.MAV_RESULT_ACCEPTED, to_load)
+        self._send(build(), to_load)
+
+    # ---- setpoints -------------------------------------------------------------------------------------------
+    def streaming(self) -> bool:
+        """Valid setpoints arrive at >= 2 Hz: the last two within 1/2 s of each other, the last within 1/2 s."""
+        if len(self.setpoint_times_us) < 2:
+            return False
+        period_us = 1e6 / STREAM_MIN_HZ
+        first, last = self.setpoint_times_us
+        return last - first <= period_us and self.boot_us - last <= period_us
+
+    def _accept(self, command: Command, time_boot_ms: int) -> None:
+        self.command = command
+        self.accepted_setpoints += 1
+        self.setpoint_times_us.append(self.boot_us)
+        self.setpoint_stamp_ms = max(self.setpoint_stamp_ms, time_boot_ms)
+
+    def _on_attitude_target(self, msg: MAV.MAVLink_message) -> None:
+        if not self._for_vehicle(msg.target_system, msg.target_component):
+            return
+        if msg.type_mask & MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
+            self._refuse("rates", "attitude setpoint refused: attitude ignored")
+            return
+        q = np.array(msg.q, dtype=float)
+        if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 0.5:
+            self._refuse("q", "attitude setpoint refused: bad quaternion")
+            return
+        if msg.type_mask & link.THRUST_BODY_SET:
+            thrust_body = np.array(getattr(msg, "thrust_body", (0.0, 0.0, 0.0)), dtype=float)
+        else:
+            thrust_body = np.array([0.0, 0.0, -float(msg.thrust)])
+        if not np.all(np.isfinite(thrust_body)):
+            self._refuse("thrust", "attitude setpoint refused: thrust not finite")
+            return
+        self._accept(Command(q_wxyz=q / np.linalg.norm(q), thrust_body=np.clip(thrust_body, -1.0, 1.0)),
+                     msg.time_boot_ms)
+
+    def _on_position_target(self, msg: MAV.MAVLink_message) -> None:
+        if not self._for_vehicle(msg.target_system, msg.target_component):
+            return
+        if msg.coordinate_frame != MAV.MAV_FRAME_LOCAL_NED:
+            self._refuse("frame", f"setpoint refused: frame {msg.coordinate_frame} (use LOCAL_NED)")
+            return
+        mask = msg.type_mask
+        accel = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+        if mask & link.FORCE_SET:
+            if not self.mission.autopilot.accept_force_setpoints:
+                self._refuse("force", "FORCE setpoint not supported")
+                return
+            self._accept(Command(force_ned_n=accel), msg.time_boot_ms)
+            return
+        use_accel = (mask & link.ACCEL_IGNORE) == 0
+        use_pos = (mask & link.POSITION_IGNORE) == 0
+        use_vel = (mask & link.VELOCITY_IGNORE) == 0
+        values = [accel] if use_accel else []
+        position = np.array([msg.x, msg.y, msg.z], dtype=float) if use_pos else None
+        velocity = np.array([msg.vx, msg.vy, msg.vz], dtype=float) if use_vel else None
+        values += [v for v in (position, velocity) if v is not None]
+        if not values or not all(np.all(np.isfinite(v)) for v in values):
+            self._refuse("mask", f"setpoint refused: type mask {mask}")
+            return
+        if use_pos or use_vel:
+            self._accept(Command(force_ned_n=link.acceleration_ned_to_force(accel, self.mission.autopilot
+                                                                           .accel_mass_kg) if use_accel else None,
+                                 position_ned_m=position, velocity_ned_m_s=velocity), msg.time_boot_ms)
+        else:
+            self._accept(Command(force_ned_n=link.acceleration_ned_to_force(accel, self.mission.autopilot
+                                                                           .accel_mass_kg)), msg.time_boot_ms)
+
+    # ---- one step ------------------------------------------------------------------------------------------
+    def tick(self) -> list[bytes]:
+        """Advance the clock one step (the physics too, once flying); return the frames due at the new time."""
+        if self.flying:
+            self._check_offboard_loss()
+            force_enu = self._force_enu()
+            w_load, w_vehicle = self.wind.forces(self.time_s)
+            self.plant.step(self.dt, force_enu, w_load, w_vehicle)
+        elif self.mode == MODE_OFFBOARD:
+            self._check_offboard_loss()
+        self.k += 1
+        self._telemetry()
+        return self.drain()
+
+    def _check_offboard_loss(self) -> None:
+        if self.mode != MODE_OFFBOARD or not self.setpoint_times_us:
+            return
+        silence_s = (self.boot_us - self.setpoint_times_us[-1]) * 1e-6
+        if silence_s > self.mission.autopilot.offboard_loss_timeout_s:
+            action = self.mission.autopilot.failsafe_action
+            self._enter(MODE_LAND if action == "land" else MODE_HOLD)
+            self.failsafe = f"offboard setpoints lost for {silence_s:.2f} s"
+            self.statustext(f"failsafe: setpoints lost, {action}", MAV.MAV_SEVERITY_CRITICAL)
+
+    def _force_enu(self) -> np.ndarray:
+        """The world force of the current mode and setpoint; also moves the attitude toward its setpoint."""
+        cmd = self.command
+        if self.mode == MODE_OFFBOARD and cmd.thrust_body is not None and cmd.q_wxyz is not None:
+            q_sp, thrust_body = cmd.q_wxyz, cmd.thrust_body
+        else:
+            force_ned = self._world_force_ned()
+            q_sp = tilt_attitude(force_ned, self.yaw_ned)
+            thrust_body = np.array([0.0, 0.0, -np.linalg.norm(force_ned) / self.mission.vehicle.max_thrust_n[2]])
+        tau = self.mission.plant.attitude_time_constant_s
+        self.q = q_sp.copy() if tau <= 0 else slerp(self.q, q_sp, 1.0 - math.exp(-self.dt / tau))
+        return frames.ned_to_enu(link.thrust_body_to_force_ned(self.q, thrust_body, self.mission.vehicle.max_thrust_n))
+
+    def _world_force_ned(self) -> np.ndarray:
+        cmd = self.command
+        if self.mode == MODE_OFFBOARD and cmd.position_ned_m is None and cmd.velocity_ned_m_s is None \
+                and cmd.force_ned_n is not None:
+            return cmd.force_ned_n
+        P = frames.enu_to_ned(self.plant.vehicle_position_m)
+        V = frames.enu_to_ned(self.plant.vehicle_velocity_m_s)
+        if self.mode == MODE_OFFBOARD:
+            feedforward = cmd.force_ned_n if cmd.force_ned_n is not None else np.zeros(3)
+            accel = feedforward / self.mission.autopilot.accel_mass_kg
+            if cmd.position_ned_m is not None:
+                accel = accel + HOLD_KP_1_S2 * (cmd.position_ned_m - P)
+            v_ref = cmd.velocity_ned_m_s if cmd.velocity_ned_m_s is not None else np.zeros(3)
+            return link.acceleration_ned_to_force(accel + HOLD_KD_1_S * (v_ref - V), self.mission.autopilot
+                                                  .accel_mass_kg)
+        reference = self.hold_ned if self.hold_ned is not None else P
+        v_ref = np.zeros(3)
+        if self.mode == MODE_LAND:
+            reference = np.array([reference[0], reference[1], P[2]])
+            v_ref = np.array([0.0, 0.0, LAND_SPEED_M_S])
+        accel = HOLD_KP_1_S2 * (reference - P) + HOLD_KD_1_S * (v_ref - V)
+        return link.acceleration_ned_to_force(accel, self.mission.autopilot.accel_mass_kg)
+
+    # ---- telemetry -------------------------------------------------------------------------------------------
+    def _due(self, kind: str, msg_id: int) -> bool:
+        period = self._periods[kind].get(msg_id, 0)
+        return period > 0 and self.k % period == 0
+
+    def _telemetry(self) -> None:
+        steps_per_s = max(1, round(1e6 / self.step_us))
+        if self.k % steps_per_s == 1 % steps_per_s:
+            self._send(self._heartbeat())
+            self._send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                     MAV.MAV_STATE_ACTIVE, 3), load=True)
+        vehicle = self._builders(load=False)
+        sent_state = False
+        for msg_id in self._periods["vehicle"]:
+            if self._due("vehicle", msg_id):
+                self._send(vehicle[msg_id]())
+                sent_state |= msg_id in (MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
+                                         MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+        load = self._builders(load=True)
+        for msg_id in self._periods["load"]:
+            if self._due("load", msg_id):
+                self._send(load[msg_id](), load=True)
+                sent_state = True
+        if sent_state:
+            self.telemetry_stamp_ms = self.boot_ms
+        self._noisy = None
+
+    def _builders(self, load: bool) -> dict:
+        if load:
+            return {MAV.MAVLINK_MSG_ID_ODOMETRY: self._load_odometry, MAV.MAVLINK_MSG_ID_WINCH_STATUS: self._winch,
+                    MAV.MAVLINK_MSG_ID_HEARTBEAT: lambda: MAV.MAVLink_heartbeat_message(
+                        MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0, MAV.MAV_STATE_ACTIVE, 3)}
+        return {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+                MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude,
+                MAV.MAVLINK_MSG_ID_ODOMETRY: self._vehicle_odometry, MAV.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+                MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+                MAV.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
+                MAV.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+                MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+                MAV.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat}
+
+    _noisy: tuple[np.ndarray, ...] | None = None
+
+    def measured(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(P, V, p, v) in NED with the plant's sensor noise, drawn once per step (shared by its messages)."""
+        if self._noisy is None:
+            plant, cfg = self.plant, self.mission.plant
+            values = [frames.enu_to_ned(x) for x in (plant.vehicle_position_m, plant.vehicle_velocity_m_s,
+                                                     plant.load_position_m, plant.load_velocity_m_s)]
+            sigmas = (cfg.position_noise_m, cfg.velocity_noise_m_s) * 2
+            self._noisy = tuple(x + self.rng.normal(0.0, s, 3) if s > 0 else x for x, s in zip(values, sigmas))
+        return self._noisy  # type: ignore[return-value]
+
+    def _heartbeat(self) -> MAV.MAVLink_message:
+        base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        main, sub = self.mode
+        status = MAV.MAV_STATE_CRITICAL if self.failsafe else (MAV.MAV_STATE_ACTIVE if self.armed
+                                                               else MAV.MAV_STATE_STANDBY)
+        return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_PX4, base,
+                                             (main << 16) | (sub << 24), status, 3)
+
+    def _local_position(self) -> MAV.MAVLink_message:
+        P, V, _, _ = self.measured()
+        return MAV.MAVLink_local_position_ned_message(self.boot_ms, *map(float, P), *map(float, V))
+
+    def _attitude(self) -> MAV.MAVLink_message:
+        return MAV.MAVLink_attitude_quaternion_message(self.boot_ms, *map(float, self.q), 0.0, 0.0, 0.0)
+
+    def _vehicle_odometry(self) -> MAV.MAVLink_message:
+        P, V, _, _ = self.measured()
+        v_body = frames.ned_to_frd(V, self.q)
+        return MAV.MAVLink_odometry_message(self.boot_us, MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD,
+                                            *map(float, P), [float(x) for x in self.q], *map(float, v_body),
+                                            0.0, 0.0, 0.0, NAN21, NAN21, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+
+    def _load_odometry(self) -> MAV.MAVLink_message:
+        """The load as a point mass: identity attitude, so its body-frame velocity is its NED velocity."""
+        _, _, p, v = self.measured()
+        return MAV.MAVLink_odometry_message(self.boot_us, MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD,
+                                            *map(float, p), [1.0, 0.0, 0.0, 0.0], *map(float, v), 0.0, 0.0, 0.0,
+                                            NAN21, NAN21, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+
+    def _winch(self) -> MAV.MAVLink_message:
+        plant = self.plant
+        rel = plant.vehicle_position_m - plant.load_position_m
+        distance = float(np.linalg.norm(rel))
+        speed = float(np.dot(rel, plant.vehicle_velocity_m_s - plant.load_velocity_m_s) / max(distance, 1e-9))
+        return MAV.MAVLink_winch_status_message(self.boot_us, distance, speed, float(plant.tension_n) / G,
+                                                math.nan, math.nan, 0, MAV.MAV_WINCH_STATUS_HEALTHY)
+
+    def _sys_status(self) -> MAV.MAVLink_message:
+        sensors = (MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO | MAV.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | MAV.MAV_SYS_STATUS_SENSOR_3D_MAG | MAV.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE)
+        return MAV.MAVLink_sys_status_message(sensors, sensors, sensors, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)
+
+    def _extended_sys_state(self) -> MAV.MAVLink_message:
+        if self.mode == MODE_LAND and self.flying:
+            landed = MAV.MAV_LANDED_STATE_LANDING
+        else:
+            landed = MAV.MAV_LANDED_STATE_IN_AIR if self.flying else MAV.MAV_LANDED_STATE_ON_GROUND
+        return MAV.MAVLink_extended_sys_state_message(MAV.MAV_VTOL_STATE_UNDEFINED, landed)
+
+    def _system_time(self) -> MAV.MAVLink_message:
+        return MAV.MAVLink_system_time_message(0, self.boot_ms)
+
+    def _home_position(self) -> MAV.MAVLink_message:
+        return MAV.MAVLink_home_position_message(HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM, *map(float, self.home_ned),
+                                                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.boot_us)
+
+    def _autopilot_version(self) -> MAV.MAVLink_message:
+        caps = (MAV.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | MAV.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | MAV.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+        return MAV.MAVLink_autopilot_version_message(caps, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                     0, 0, 0x5155_4C4F_4144 + self.mission.autopilot.system_id)

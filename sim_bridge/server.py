@@ -1,0 +1,324 @@
+"""The bridge's UDP endpoint and its clocks: real time, or lockstep with the offboard app.
+
+Addressing (as PX4's SITL): ``--listen udpin:HOST:PORT`` binds and waits for the peer's first packet (the
+peer's address is then the source of its latest packet); ``--connect udpout:HOST:PORT`` sends first, from a
+free local port, to a peer that listens (MAVSDK ``udpin://``, MAVProxy ``--master=udpin:``, the app on 14540).
+Loopback by default. Once bound, one JSON line goes to stdout for a parent process:
+``{"sitl": "ready", "local": "127.0.0.1:PORT", "remote": "HOST:PORT" | null, "lockstep": bool, ...}``,
+and when the bridge ends a ``{"sitl": "done", ...}`` line with the run's figures.
+
+Each step's frames (telemetry of the vehicle and of the load) leave in one datagram (split at 1400 bytes).
+
+Clocks. One step is 1/``autopilot.telemetry_hz`` (rounded to a whole microsecond).
+* Real time: steps are paced by the wall clock (absolute deadlines; after a stall of more than 0.25 s the
+  schedule restarts instead of catching up).
+* Lockstep: while the vehicle flies in OFFBOARD, after sending a step's telemetry stamped T (time_boot_ms of
+  LOCAL_POSITION_NED and ATTITUDE_QUATERNION; ODOMETRY's time_usec // 1000) the bridge waits for a setpoint
+  whose time_boot_ms is >= T (the app echoes the stamp of the telemetry it answers), then steps at once. A
+  setpoint with an older stamp is applied but does not release the step. With no such setpoint for
+  ``autopilot.lockstep_timeout_s`` of wall time the bridge runs on by itself in real time (so a dead peer
+  meets the offboard-loss failsafe), and goes back to lockstep at the next valid setpoint. Before the flight
+  starts (physics frozen at the initial state) and after it leaves OFFBOARD (hold, land) the clock is real
+  time. A run is then deterministic: the same mission and the same answers give the same states.
+
+Fault injection (``[faults]``), on datagrams in both directions, each direction with its own generator from
+``faults.seed``: loss, duplication, reordering (a datagram held back behind the next one, or for at most
+50 ms), fixed delay and uniform jitter (wall-clock). Sensor noise (``plant.position_noise_m``,
+``plant.velocity_noise_m_s``, seeded by ``plant.noise_seed``) is added by the autopilot to what it reports.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from offboard.link import Codec, Endpoint, LinkError
+from offboard.mission import Faults, Mission
+from sim_bridge.autopilot import Autopilot
+
+MAX_DATAGRAM = 1400
+REORDER_HOLD_S = 0.05
+PARENT_CHECK_S = 1.0
+STALL_RESET_S = 0.25
+
+Ready = Callable[[str, int], None]
+
+
+class BridgeError(RuntimeError):
+    """The bridge cannot start as asked (bad URL, port in use)."""
+
+
+class FaultInjector:
+    """Loss, duplication, reordering, delay and jitter of datagrams on their way to ``deliver``."""
+
+    def __init__(self, faults: Faults, rng: np.random.Generator, loop: asyncio.AbstractEventLoop,
+                 deliver: Callable[[bytes], None]) -> None:
+        self.faults, self.rng, self.loop, self.deliver = faults, rng, loop, deliver
+        self.active = any((faults.loss_probability, faults.delay_s, faults.jitter_s,
+                           faults.duplicate_probability, faults.reorder_probability))
+        self._held: bytes | None = None
+        self._flush: asyncio.TimerHandle | None = None
+        self.dropped = self.duplicated = self.reordered = 0
+
+    def __call__(self, data: bytes) -> None:
+        if not self.active:
+            self.deliver(data)
+            return
+        f, rng = self.faults, self.rng
+        if rng.random() < f.loss_probability:
+            self.dropped += 1
+            return
+        copies = 2 if rng.random() < f.duplicate_probability else 1
+        self.duplicated += copies - 1
+        if self._held is None and rng.random() < f.reorder_probability:
+            self.reordered += 1
+            self._held = data
+            self._flush = self.loop.call_later(REORDER_HOLD_S, self._release)
+            return
+        delay = f.delay_s + (rng.uniform(0.0, f.jitter_s) if f.jitter_s > 0 else 0.0)
+        for _ in range(copies):
+            self._later(delay, data)
+        self._release(delay)
+
+    def _release(self, delay: float = 0.0) -> None:
+        if self._held is not None:
+            held, self._held = self._held, None
+            if self._flush is not None:
+                self._flush.cancel()
+            self._later(delay, held)
+
+    def _later(self, delay: float, data: bytes) -> None:
+        if delay > 0:
+            self.loop.call_later(delay, self.deliver, data)
+        else:
+            self.deliver(data)
+
+
+@dataclass
+class BridgeStats:
+    rx: int = 0
+    tx_datagrams: int = 0
+    drops: int = 0
+    lockstep_timeouts: int = 0
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, bridge: "Bridge") -> None:
+        self.bridge = bridge
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.bridge.received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. the peer's port is not open yet
+        self.bridge.stats.drops += 1
+
+
+class Bridge:
+    """The emulated vehicle on a UDP socket, stepping on its clock until stopped or ``duration_s`` of flight."""
+
+    def __init__(self, mission: Mission, listen: str | None, connect: str | None, lockstep: bool) -> None:
+        if (listen is None) == (connect is None):
+            raise BridgeError("give exactly one of listen (udpin:HOST:PORT) and connect (udpout:HOST:PORT)")
+        try:
+            self.endpoint = Endpoint.parse(listen if listen is not None else connect)  # type: ignore[arg-type]
+        except LinkError as exc:
+            raise BridgeError(str(exc)) from None
+        wanted = "udpin" if listen is not None else "udpout"
+        if self.endpoint.kind != wanted:
+            raise BridgeError(f"{'--listen' if listen else '--connect'} takes a {wanted}:HOST:PORT URL")
+        self.mission = mission
+        self.lockstep = lockstep
+        self.autopilot = Autopilot(mission)
+        self.parser = Codec(255, 0)
+        self.stats = BridgeStats()
+        self.peer: tuple[str, int] | None = None if listen is not None else (self.endpoint.host, self.endpoint.port)
+        self.local: tuple[str, int] | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._answer: asyncio.Future[bool] | None = None
+        self._free_running = False
+        self._stop: asyncio.Event | None = None
+        self.min_tension_n = float("inf")
+
+    # ---- sockets ---------------------------------------------------------------------------------------------
+    async def start(self) -> tuple[str, int]:
+        loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        seeds = np.random.SeedSequence(self.mission.faults.seed).spawn(2)
+        self._outgoing = FaultInjector(self.mission.faults, np.random.default_rng(seeds[0]), loop, self._sendto)
+        self._incoming = FaultInjector(self.mission.faults, np.random.default_rng(seeds[1]), loop, self._parse)
+        try:
+            if self.peer is None:
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Protocol(self), local_addr=(self.endpoint.host or "127.0.0.1", self.endpoint.port))
+            else:
+                transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), remote_addr=self.peer)
+        except OSError as exc:
+            raise BridgeError(f"cannot open the bridge's socket: {exc.strerror or exc}") from None
+        self._transport = transport
+        self.local = transport.get_extra_info("sockname")[:2]
+        return self.local  # type: ignore[return-value]
+
+    def _sendto(self, data: bytes) -> None:
+        if self._transport is None or self._transport.is_closing() or self.peer is None:
+            return
+        self._transport.sendto(data, None if self.endpoint.kind == "udpout" else self.peer)
+        self.stats.tx_datagrams += 1
+
+    def send(self, frames: list[bytes]) -> None:
+        """Send frames, packed into as few datagrams as fit MAX_DATAGRAM."""
+        batch = b""
+        for frame in frames:
+            if batch and len(batch) + len(frame) > MAX_DATAGRAM:
+                self._outgoing(batch)
+                batch = b""
+            batch += frame
+        if batch:
+            self._outgoing(batch)
+
+    def received(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self.endpoint.kind == "udpin":
+            self.peer = addr
+        self._incoming(data)
+
+    def _parse(self, data: bytes) -> None:
+        try:
+            messages = self.parser.parse_buffer(data) or []
+        except Exception:
+            self.stats.drops += 1
+            self.parser.buf, self.parser.buf_index = bytearray(), 0
+            return
+        autopilot = self.autopilot
+        for msg in messages:
+            if msg.get_type() == "BAD_DATA":
+                self.stats.drops += 1
+                continue
+            self.stats.rx += 1
+            accepted = autopilot.accepted_setpoints
+            frames = autopilot.handle(msg)
+            if frames:
+                self.send(frames)
+            if autopilot.accepted_setpoints != accepted:
+                self._free_running = False
+        if self.parser.buf_len() > 0:
+            self.stats.drops += 1
+            self.parser.buf, self.parser.buf_index = bytearray(), 0
+        if self._answer is not None and not self._answer.done() and not autopilot.awaiting_setpoint():
+            self._answer.set_result(True)
+
+    # ---- clock -----------------------------------------------------------------------------------------------
+    def step(self) -> None:
+        """One step of the autopilot and plant, its frames sent."""
+        self.send(self.autopilot.tick())
+        if self.autopilot.flying:
+            self.min_tension_n = min(self.min_tension_n, self.autopilot.plant.tension_n)
+
+    async def _wait_answer(self) -> bool:
+        loop = asyncio.get_running_loop()
+        self._answer = loop.create_future()
+        timer = loop.call_later(self.mission.autopilot.lockstep_timeout_s,
+                                lambda: self._answer.done() or self._answer.set_result(False))  # type: ignore
+        try:
+            return await self._answer
+        finally:
+            timer.cancel()
+            self._answer = None
+
+    async def run(self, duration_s: float | None = None) -> None:
+        """Step until stop() or until the flight has lasted duration_s (simulated seconds from t = 0)."""
+        assert self._stop is not None, "start() first"
+        loop = asyncio.get_running_loop()
+        autopilot = self.autopilot
+        dt = autopilot.dt
+        deadline = loop.time()
+        while not self._stop.is_set():
+            self.step()
+            if duration_s is not None and autopilot.t0_k is not None and autopilot.time_s >= duration_s - 1e-9:
+                break
+            if self.lockstep and not self._free_running and autopilot.awaiting_setpoint():
+                if not await self._wait_answer():
+                    self.stats.lockstep_timeouts += 1
+                    self._free_running = True
+                deadline = loop.time()
+                continue
+            deadline += dt
+            delay = deadline - loop.time()
+            if delay < -STALL_RESET_S:
+                deadline = loop.time()
+            await asyncio.sleep(max(0.0, delay))
+
+    def stop(self) -> None:
+        if self._stop is not None:
+            self._stop.set()
+        if self._answer is not None and not self._answer.done():
+            self._answer.set_result(False)
+
+    def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+
+    def summary(self) -> dict[str, object]:
+        ap = self.autopilot
+        return {"sitl": "done", "flight_time_s": round(ap.time_s, 9), "steps": ap.k, "armed": ap.armed,
+                "mode": ap.mode_name, "failsafe": ap.failsafe, "rx": self.stats.rx,
+                "tx_datagrams": self.stats.tx_datagrams, "drops": self.stats.drops,
+                "lockstep_timeouts": self.stats.lockstep_timeouts,
+                "min_tension_n": None if self.min_tension_n == float("inf") else self.min_tension_n,
+                "slack_s": ap.plant.slack_time_s}
+
+
+async def _watch_parent(stop: Callable[[], None]) -> None:
+    """Stop when the parent process goes away (the bridge was started by `slungload fly --sitl`)."""
+    parent = os.getppid()
+    while os.getppid() == parent:
+        await asyncio.sleep(PARENT_CHECK_S)
+    stop()
+
+
+async def serve(mission: Mission, listen: str | None, connect: str | None, lockstep: bool,
+                duration_s: float | None = None, ready: Ready | None = None,
+                watch_parent: bool = False) -> dict[str, object]:
+    """Run the bridge on the running loop until stopped (SIGINT/SIGTERM), or duration_s of flight; the summary."""
+    bridge = Bridge(mission, listen, connect, lockstep)
+    host, port = await bridge.start()
+    loop = asyncio.get_running_loop()
+    signals = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, bridge.stop)
+            signals.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread, or no signals here
+            pass
+    watcher = asyncio.ensure_future(_watch_parent(bridge.stop)) if watch_parent else None
+    if ready is not None:
+        ready(host, port)
+    try:
+        await bridge.run(duration_s)
+    finally:
+        if watcher is not None:
+            watcher.cancel()
+        for sig in signals:
+            loop.remove_signal_handler(sig)
+        bridge.close()
+    return bridge.summary()
+
+
+def run_sitl(mission: Mission, listen: str | None, connect: str | None, lockstep: bool,
+             duration_s: float | None = None, ready: Ready | None = None) -> dict[str, object]:
+    """Blocking: serve the bridge on its own event loop; ready(host, port) is called once the socket is bound."""
+    return asyncio.run(serve(mission, listen, connect, lockstep, duration_s, ready))
+
+
+def print_ready(bridge_args: dict[str, object]) -> Ready:
+    """A ready callback that prints the ``{"sitl": "ready", ...}`` line on stdout."""
+    def ready(host: str, port: int) -> None:
+        print(json.dumps({"sitl": "ready", "local": f"{host}:{port}", **bridge_args}), flush=True)
+        sys.stdout.flush()
+
+    return ready
