@@ -29,7 +29,7 @@ carries them; /tf and /scene: at ``viz_rate_hz`` of flight time (default 50 Hz).
 Time: each message carries its flight time ``t`` (s; t = 0 at OFFBOARD) as a JSON number, which is what
 `review` reads back (exactly: JSON floats round-trip). The MCAP log time is that flight time shifted to
 the Unix epoch at the first record (so Foxglove replays at flight speed also for lockstep runs, which are
-faster than real time); the publish time is the wall clock when the message was written.
+faster than real time); the publish time equals it (the wall clock is in /state's ``wall_s``).
 
 Crash safety: the file is written without a user-space buffer, and a chunk is finished when it holds
 ``chunk_period_s`` of flight time or of wall time (default 0.5 s), or ``chunk_size`` bytes (64 KiB
@@ -60,7 +60,7 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 from numpy.typing import NDArray
 
 from offboard import __version__
@@ -75,6 +75,8 @@ DEFAULT_CHUNK_SIZE = 64 * 1024
 DEFAULT_CHUNK_PERIOD_S = 0.5
 DEFAULT_VIZ_RATE_HZ = 50.0
 PATH_PERIOD_S = 1.0
+# No attachment index: this log has no attachments, and an empty group's summary offset is flagged by checkers.
+INDEX_TYPES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA
 
 
 class LogError(RuntimeError):
@@ -227,7 +229,7 @@ class LogSample:
 
 
 @dataclass
-class _Columns:
+class Columns:
     """What the metrics need, one entry per record, exactly as logged (shared with review)."""
 
     t: list[float] = field(default_factory=list)
@@ -241,7 +243,7 @@ class _Columns:
     link: dict[float, dict[str, Any]] = field(default_factory=dict)
 
 
-def samples_from_columns(columns: _Columns) -> FlightSamples:
+def samples_from_columns(columns: Columns) -> FlightSamples:
     """The metrics' samples from logged columns: tension NaN and slack flags False where a record has none;
     link counters carried forward (loop period NaN, failsafe None) where a record has no link health."""
     if not columns.t:
@@ -400,9 +402,11 @@ class FlightLog:
                  chunk_size: int, chunk_period_s: float, viz_rate_hz: float | None) -> None:
         self.path = path
         self._file = _DirectFile(path)
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                              index_types=INDEX_TYPES)
         self._writer.start(profile="", library=f"slungload {__version__}")
         self._channels = {topic: self._register(topic, schema) for topic, schema in CHANNELS.items()}
+        self._sequence = dict.fromkeys(CHANNELS, 0)
         self._output = output
         self._path_points = None if desired_path_m is None else np.asarray(desired_path_m, dtype=float).tolist()
         self._chunk_period_s = chunk_period_s
@@ -414,7 +418,7 @@ class FlightLog:
         self._next_viz = -math.inf
         self._next_path = -math.inf
         self._last_t = 0.0
-        self._columns = _Columns()
+        self._columns = Columns()
         self._closed = False
         self._write_metadata(mission_table)
 
@@ -472,7 +476,8 @@ class FlightLog:
         return max(0, self._base_ns + round(t * 1e9))
 
     def _put(self, topic: str, log_ns: int, message: dict[str, Any]) -> None:
-        self._writer.add_message(self._channels[topic], log_ns, encode(message), time.time_ns())
+        self._sequence[topic] += 1
+        self._writer.add_message(self._channels[topic], log_ns, encode(message), log_ns, self._sequence[topic])
 
     def record(self, sample: LogSample) -> None:
         """Write one control period: /state, /desired, /control, /estimates, and what the sample carries."""
@@ -635,7 +640,7 @@ def recover(src: str | Path, dst: str | Path, *, chunk_size: int = DEFAULT_CHUNK
     was read; ``complete`` is False when src was cut off."""
     found = read_stream(src)
     with open(dst, "wb") as out:
-        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, index_types=INDEX_TYPES)
         writer.start(profile="", library=f"slungload {__version__} recover")
         schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
                       for sid, s in sorted(found.schemas.items())}
