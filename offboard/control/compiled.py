@@ -15,6 +15,8 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
 
 CACHE_ENV = "SLUNGLOAD_CACHE_DIR"
 
@@ -72,3 +74,25 @@ def compile_function(function: ca.Function, directory: Path | None = None) -> tu
     except (CompileError, OSError):
         return function, False
     return ca.external(function.name(), str(library)), True
+
+
+class BufferedFunction:
+    """A CasADi Function called through its preallocated buffers: inputs are copied into fixed numpy arrays,
+    outputs land in fixed numpy arrays (returned as views, overwritten by the next call). This is the fast
+    call path: no argument conversion, no allocation."""
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._buffer, self._trigger = function.buffer()
+        for i, arg in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(arg))
+        for i, res in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(res))
+
+    def __call__(self, *args: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        for target, value in zip(self.inputs, args):
+            target[:] = value
+        self._trigger()
+        return self.outputs

@@ -1,0 +1,322 @@
+"""The offline closed loop of `slungload sim`: the rigid plant (4) with the mission's winds, closed by the
+controller u_cl of (82) with its estimator state xi (Theorem 7.20, (84)).
+
+Two modes:
+- continuous (``rate_hz=None``): the paper's continuous-time law; (z, xi) in R^24 integrated by scipy's
+  solve_ivp (LSODA by default, given the exact Jacobian of the closed-loop field from CasADi's AD), sampled at
+  ``sim.sample_hz``;
+- sampled (``rate_hz`` given): as the app does, u = u_cl(t_k, z_k, xi_k) held over each period and xi
+  integrated over the period by one Euler step (Controller.step); the plant over each period by classical
+  Runge-Kutta (4 stages, ``substeps`` per period) with the force held; samples at the rate.
+
+Winds: "constant" (w = wind.load_force_n on the load, W = wind.vehicle_force_n on the vehicle) and the paper's
+"sinusoidal" winds of simulation (5): F(t) = |F| s(t) / |s(t)|, s(t) = direction + amplitude (cos(omega t),
+sin(omega t), 0), |F| the norm of the corresponding force key.
+
+The law is undefined outside its domain (an estimate out of its ball, ||P - p|| = 0, a non-finite value):
+the run then stops with :class:`ControllerDomainError`, which carries the samples so far.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+from scipy.integrate import solve_ivp
+
+from offboard import mission as mission_mod
+from offboard import preflight, trajectory
+from offboard.control import compiled, law
+from offboard.control.controller import Controller
+from offboard.model import Params, disturbances, dynamics, tension
+
+Array = NDArray[np.float64]
+Progress = Callable[[float, float], None]
+# Relative slack on the estimates' balls before the run is declared out of the domain (the projection keeps
+# the closed balls invariant in continuous time; the sampled mode's Euler step may overshoot by O(dt^2)).
+BALL_TOLERANCE = 1e-6
+
+
+class ClosedLoopError(ValueError):
+    """A mission this closed loop cannot run (e.g. a wind model it does not implement)."""
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """Samples of a closed-loop run (N samples; SI units, ENU).
+
+    Attributes
+    ----------
+    t_s : (N,) sample times, s.
+    z : (N, 12) plant state (p, P, v, V), m and m/s.
+    xi : (N, 12) estimator state (d_T, D_T, d_tau, D_tau), m/s**2.
+    u : (N, 3) the vehicle's force, N.
+    tension_n : (N,) true cable tension (5) of the plant, N.
+    desired_m : (N, 3) p_*(t), m.
+    w_n, W_n : (N, 3) the winds on the load and on the vehicle, N.
+    d_true, D_true : (3,) the true disturbances (11) for constant winds, else None.
+    wall_s : wall-clock seconds of the run.
+    rhs_evaluations : evaluations of the closed-loop field (continuous) or control periods (sampled).
+    """
+
+    t_s: Array
+    z: Array
+    xi: Array
+    u: Array
+    tension_n: Array
+    desired_m: Array
+    w_n: Array
+    W_n: Array  # noqa: N815 - the paper's symbol
+    d_true: Array | None
+    D_true: Array | None  # noqa: N815
+    wall_s: float
+    rhs_evaluations: int
+
+    @property
+    def error_m(self) -> Array:
+        """||p - p_*|| at each sample, m."""
+        return np.linalg.norm(self.z[:, 0:3] - self.desired_m, axis=1)
+
+
+class ControllerDomainError(RuntimeError):
+    """The state or an estimate left the controller's domain at time ``t_s``; ``result`` has the samples so far."""
+
+    def __init__(self, reason: str, t_s: float, result: ClosedLoopResult) -> None:
+        super().__init__(f"t = {t_s:.3f} s: {reason}")
+        self.reason, self.t_s, self.result = reason, t_s, result
+
+
+class Winds:
+    """The mission's winds (w on the load, W on the vehicle) as functions of time, N."""
+
+    def __init__(self, cfg: mission_mod.Wind) -> None:
+        if cfg.model not in ("constant", "sinusoidal"):
+            raise ClosedLoopError(f"wind.model = {cfg.model!r}: the offline loop runs 'constant' and 'sinusoidal'")
+        self.constant = cfg.model == "constant"
+        self._w, self._W = np.asarray(cfg.load_force_n, dtype=float), np.asarray(cfg.vehicle_force_n, dtype=float)
+        s = cfg.sinusoidal
+        self._dirs = (np.asarray(s.load_direction, dtype=float), np.asarray(s.vehicle_direction, dtype=float))
+        self._amplitude, self._omega = s.amplitude, s.omega_rad_s
+
+    def __call__(self, t: float) -> tuple[Array, Array]:
+        if self.constant:
+            return self._w, self._W
+        turn = self._amplitude * np.array([math.cos(self._omega * t), math.sin(self._omega * t), 0.0])
+        out = []
+        for force, direction in zip((self._w, self._W), self._dirs):
+            s = direction + turn
+            out.append(np.linalg.norm(force) * s / np.linalg.norm(s))
+        return out[0], out[1]
+
+
+def plant_field(z: ca.SX, u: ca.SX, w: ca.SX, W: ca.SX, plant: ca.SX) -> ca.SX:
+    """The rigid plant (4) with the tension (5) (ERRATA 9 layout) as a CasADi expression; plant = (M, m, l, g).
+    The same equations as offboard.model.dynamics (a test checks they agree)."""
+    M, m, l, g = plant[0], plant[1], plant[2], plant[3]
+    p, P, v, V = z[0:3], z[3:6], z[6:9], z[9:12]
+    n = (P - p) / l
+    T = ca.dot((m * u + m * W - M * w) / (m + M), n) + m * M * ca.sumsqr(V - v) / ((m + M) * l)
+    e3 = ca.DM([0.0, 0.0, 1.0])
+    return ca.vertcat(v, V, T / m * n - g * e3 + w / m, u / M - T / M * n - g * e3 + W / M)
+
+
+@lru_cache(maxsize=1)
+def closed_loop_functions() -> tuple[ca.Function, ca.Function]:
+    """The closed-loop field (84) F(y, jet, w, W, prm, plant) -> y_dot with y = (z, xi), and its Jacobian
+    in y, both exact (AD)."""
+    y, jet = ca.SX.sym("y", 24), ca.SX.sym("jet", 15)
+    w, W = ca.SX.sym("w", 3), ca.SX.sym("W", 3)
+    prm, plant = ca.SX.sym("prm", len(law.PARAM_NAMES)), ca.SX.sym("plant", 4)
+    u, xi_dot = law.law_function()(y[0:12], y[12:24], jet, prm)
+    y_dot = ca.vertcat(plant_field(y[0:12], u, w, W, plant), xi_dot)
+    args, names = [y, jet, w, W, prm, plant], ["y", "jet", "w", "W", "prm", "plant"]
+    field = ca.Function("closed_loop", args, [y_dot], names, ["y_dot"])
+    jac = ca.Function("closed_loop_jac", args, [ca.densify(ca.jacobian(y_dot, y))], names, ["jac"])
+    return field, jac
+
+
+def _domain_reason(ctrl: Controller, y: Array) -> str | None:
+    """Why (z, xi) is outside the law's domain, or None."""
+    if not np.all(np.isfinite(y)):
+        return "the state or an estimate is not finite"
+    g = ctrl.gains
+    if np.linalg.norm(y[3:6] - y[0:3]) < 1e-9:
+        return "||P - p|| = 0: the cable direction n is undefined"
+    if not ctrl.gains.estimators:
+        return None
+    for name, block, radius in (("d_T", 12, g.d_hat_bound), ("D_T", 15, g.D_hat_bound),
+                                ("d_tau", 18, g.d_hat_bound), ("D_tau", 21, g.D_hat_bound)):
+        size = float(np.linalg.norm(y[block:block + 3]))
+        if size > radius * (1 + BALL_TOLERANCE):
+            return f"||{name}|| = {size:.6f} left its ball of radius {radius}"
+    return None
+
+
+class _Run:
+    """What one run needs: the mission's trajectory, winds, plant and controller."""
+
+    def __init__(self, m: mission_mod.Mission, ctrl: Controller | None, xi0: Array) -> None:
+        self.traj = trajectory.from_mission(m.trajectory)
+        self.winds = Winds(m.wind)
+        self.plant = preflight.plant_params(m)
+        self.ctrl = ctrl or Controller.from_mission(m)
+        self.z0 = preflight.initial_state(m, self.traj)
+        self.xi0 = xi0 if self.ctrl.gains.estimators else np.zeros(12)
+
+    def result(self, t: Array, z: Array, xi: Array, u: Array | None, wall: float, count: int) -> ClosedLoopResult:
+        """Fill in the force (recomputed where not given), tension, desired position and winds at the samples."""
+        n = t.size
+        us, tens, ws, Ws = np.zeros((n, 3)), np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3))
+        jets = self.traj.jet(t, 4) if n else np.zeros((5, 0, 3))
+        for k in range(n):
+            ws[k], Ws[k] = self.winds(float(t[k]))
+            us[k] = u[k] if u is not None else self.ctrl.evaluate_into(z[k], xi[k], jets[:, k])[0]
+            tens[k] = float(tension(self.plant, z[k], us[k], ws[k], Ws[k]))
+        d_true = D_true = None
+        if self.winds.constant:
+            d_true, D_true = disturbances(self.plant, ws[0] if n else self.winds(0.0)[0], self.winds(0.0)[1])
+        return ClosedLoopResult(t_s=t, z=z, xi=xi, u=us, tension_n=tens, desired_m=jets[0].reshape(n, 3),
+                                w_n=ws, W_n=Ws, d_true=d_true, D_true=D_true, wall_s=wall, rhs_evaluations=count)
+
+
+def simulate(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: float | None = None,
+             progress: Progress | None = None, controller: Controller | None = None, rtol: float = 1e-8,
+             atol: float = 1e-9, method: str = "LSODA", substeps: int = 2, chunk_s: float = 1.0,
+             xi0: Array | None = None) -> ClosedLoopResult:
+    """Run the closed loop (84) of a mission from t = 0 for ``duration_s`` (default sim.duration_s).
+
+    Parameters
+    ----------
+    m : the mission (plant, winds, trajectory, initial state, controller).
+    duration_s : simulated seconds; default ``m.sim.duration_s``.
+    rate_hz : None: the continuous-time law, samples at ``m.sim.sample_hz``; a rate: the zero-order-hold
+        loop of the app at that rate, samples at the rate.
+    progress : ``progress(t_sim: float, error_m: float) -> None``, called about every ``chunk_s`` of
+        simulated time with the load's position error at that time.
+    controller : a prebuilt Controller (default: ``Controller.from_mission(m)``, compiled when possible).
+    rtol, atol, method : solve_ivp's tolerances and method (continuous mode).
+    substeps : Runge-Kutta steps per control period (sampled mode).
+    chunk_s : the continuous mode integrates in chunks of this length (progress, domain checks).
+    xi0 : the estimator state at t = 0 (default zeros, as in the paper's simulations).
+
+    Raises ControllerDomainError (with the samples so far) when the law's domain is left.
+    """
+    run = _Run(m, controller, np.zeros(12) if xi0 is None else np.asarray(xi0, dtype=float))
+    duration = m.sim.duration_s if duration_s is None else duration_s
+    if rate_hz is not None:
+        return _simulate_sampled(run, duration, rate_hz, substeps, progress)
+    return _simulate_continuous(run, duration, m.sim.sample_hz, progress, rtol, atol, method, chunk_s)
+
+
+def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress: Progress | None, rtol: float,
+                         atol: float, method: str, chunk_s: float) -> ClosedLoopResult:
+    start = time.perf_counter()
+    field_fn, jac_fn = closed_loop_functions()
+    field = compiled.BufferedFunction(compiled.compile_function(field_fn)[0] if run.ctrl.compiled else field_fn)
+    jac = compiled.BufferedFunction(compiled.compile_function(jac_fn)[0] if run.ctrl.compiled else jac_fn)
+    prm = run.ctrl.gains.vector()
+    plant = np.array([run.plant.M, run.plant.m, run.plant.l, run.plant.g])
+    for f in (field, jac):
+        f.inputs[4][:], f.inputs[5][:] = prm, plant
+    count = 0
+
+    def load(f: compiled.BufferedFunction, t: float, y: Array) -> None:
+        w, W = run.winds(t)
+        f(y, run.traj.jet(t, 4).ravel(), w, W)
+
+    def rhs(t: float, y: Array) -> Array:
+        nonlocal count
+        count += 1
+        load(field, t, y)
+        return field.outputs[0].copy()
+
+    def jacobian(t: float, y: Array) -> Array:
+        load(jac, t, y)
+        return jac.outputs[0].reshape(24, 24, order="F").copy()
+
+    n_samples = int(math.floor(duration * sample_hz + 1e-9)) + 1
+    t_eval = np.arange(n_samples) / sample_hz
+    y = np.concatenate([run.z0, run.xi0])
+    reason = _domain_reason(run.ctrl, y)
+    if reason is not None:
+        raise ControllerDomainError(reason, 0.0, _finish(run, [t_eval[:0]], [np.zeros((0, 24))], start, 0))
+    ts, ys = [t_eval[:1]], [y[None, :]]
+    t0 = 0.0
+    kwargs = {"jac": jacobian} if method in ("LSODA", "BDF", "Radau") else {}
+    while t0 < duration - 1e-12:
+        t1 = min(duration, t0 + chunk_s)
+        inside = t_eval[(t_eval > t0 + 1e-12) & (t_eval <= t1 + 1e-12)]
+        eval_at = np.unique(np.append(inside, t1))
+        sol = solve_ivp(rhs, (t0, t1), y, method=method, t_eval=eval_at, rtol=rtol, atol=atol, **kwargs)
+        keep = np.isin(eval_at, inside)
+        states = sol.y.T
+        reason = "the integrator failed: " + sol.message if not sol.success else None
+        for k in range(states.shape[0]):
+            reason = reason or _domain_reason(run.ctrl, states[k])
+            if reason is not None:
+                good = np.arange(states.shape[0]) < k
+                ts.append(sol.t[good & keep[:states.shape[0]]])
+                ys.append(states[good & keep[:states.shape[0]]])
+                t_bad = float(sol.t[k]) if k < sol.t.size else t0
+                raise ControllerDomainError(reason, t_bad, _finish(run, ts, ys, start, count))
+        ts.append(sol.t[keep])
+        ys.append(states[keep])
+        y, t0 = states[-1], t1
+        if progress is not None:
+            progress(t1, float(np.linalg.norm(y[0:3] - run.traj.jet(t1, 0)[0])))
+    return _finish(run, ts, ys, start, count)
+
+
+def _finish(run: _Run, ts: list[Array], ys: list[Array], start: float, count: int,
+            us: list[Array] | None = None) -> ClosedLoopResult:
+    t = np.concatenate(ts)
+    y = np.concatenate(ys) if ys else np.zeros((0, 24))
+    u = np.concatenate(us) if us else None
+    return run.result(t, y[:, :12], y[:, 12:], u, time.perf_counter() - start, count)
+
+
+def _rk4(plant: Params, z: Array, u: Array, winds: Winds, t: float, h: float) -> Array:
+    """One classical Runge-Kutta step of the plant (4) with the force u held."""
+    def f(tt: float, zz: Array) -> Array:
+        w, W = winds(tt)
+        return dynamics(plant, zz, u, w, W)
+
+    k1 = f(t, z)
+    k2 = f(t + h / 2, z + h / 2 * k1)
+    k3 = f(t + h / 2, z + h / 2 * k2)
+    k4 = f(t + h, z + h * k3)
+    return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
+                      progress: Progress | None) -> ClosedLoopResult:
+    start = time.perf_counter()
+    period = 1.0 / rate_hz
+    n = int(math.floor(duration * rate_hz + 1e-9)) + 1
+    t = np.arange(n) * period
+    jets = run.traj.jet(t, 4)
+    zs, xis, us = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 3))
+    z, xi = run.z0.copy(), run.xi0.copy()
+    next_report = 1.0
+    for k in range(n):
+        reason = _domain_reason(run.ctrl, np.concatenate([z, xi]))
+        if reason is not None:
+            raise ControllerDomainError(reason, float(t[k]), _finish(run, [t[:k]], [np.hstack([zs[:k], xis[:k]])],
+                                                                     start, k, [us[:k]]))
+        u, xi_next = run.ctrl.step(z, xi, jets[:, k], period)
+        zs[k], xis[k], us[k] = z, xi, u
+        if k + 1 < n:
+            h = period / substeps
+            for j in range(substeps):
+                z = _rk4(run.plant, z, u, run.winds, float(t[k]) + j * h, h)
+            xi = xi_next
+        if progress is not None and t[k] >= next_report:
+            progress(float(t[k]), float(np.linalg.norm(zs[k, 0:3] - jets[0, k])))
+            next_report += 1.0
+    return _finish(run, [t], [np.hstack([zs, xis])], start, n, [us])

@@ -1,0 +1,128 @@
+"""The offline closed loop (84) on the paper's missions: the load tracks, the cable stays taut, the estimates
+stay in their balls; without estimators it does not track; mismatch and turning winds still track; the
+sampled (zero-order-hold) loop agrees with the continuous one; leaving the domain is a typed error."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from offboard import closed_loop, mission
+from offboard.model import Params, dynamics
+
+BASELINE = "missions/paper/baseline.toml"
+
+
+def rms_last(result: closed_loop.ClosedLoopResult, window_s: float = 20.0) -> float:
+    keep = result.t_s >= result.t_s[-1] - window_s
+    return float(np.sqrt(np.mean(result.error_m[keep] ** 2)))
+
+
+def assert_in_balls(result: closed_loop.ClosedLoopResult, c: mission.Controller) -> None:
+    for block, radius in enumerate((c.d_hat_bound, c.D_hat_bound, c.d_hat_bound, c.D_hat_bound)):
+        assert np.linalg.norm(result.xi[:, 3 * block: 3 * block + 3], axis=1).max() <= radius
+
+
+@pytest.fixture(scope="module")
+def baseline_120() -> closed_loop.ClosedLoopResult:
+    seen: list[tuple[float, float]] = []
+    result = closed_loop.simulate(mission.load(BASELINE), duration_s=120.0,
+                                  progress=lambda t, err: seen.append((t, err)))
+    assert [t for t, _ in seen] == pytest.approx(np.arange(1.0, 121.0))
+    return result
+
+
+def test_baseline_converges(baseline_120: closed_loop.ClosedLoopResult) -> None:
+    r = baseline_120
+    at_60 = r.t_s <= 60.0 + 1e-9
+    sixty = dataclasses.replace(r, t_s=r.t_s[at_60], z=r.z[at_60], desired_m=r.desired_m[at_60])
+    assert r.t_s.size == 12001 and r.t_s[1] == pytest.approx(0.01)
+    assert rms_last(sixty) < 0.03 and sixty.error_m[-1] < 0.03
+    assert r.error_m[-1] < sixty.error_m[-1]                      # still shrinking
+    assert r.error_m[0] == pytest.approx(np.linalg.norm(r.z[0, :3] - r.desired_m[0]))
+    assert r.tension_n.min() > 0.0
+    assert_in_balls(r, mission.load(BASELINE).controller)
+    np.testing.assert_allclose(r.d_true, np.array([0.2774687, 0.0, -0.2774687]) / 0.4)
+
+
+def test_estimators_off_does_not_track(baseline_120: closed_loop.ClosedLoopResult) -> None:
+    off = closed_loop.simulate(mission.load(BASELINE, ["controller.estimators=false"]))
+    assert np.all(off.xi == 0.0)
+    on_rms = rms_last(dataclasses.replace(baseline_120, t_s=baseline_120.t_s[:6001], z=baseline_120.z[:6001],
+                                          desired_m=baseline_120.desired_m[:6001]))
+    assert rms_last(off) >= 10 * on_rms and rms_last(off) > 1.0
+
+
+@pytest.mark.parametrize("name", ["model_mismatch", "time_varying_wind"])
+def test_robust_missions_still_track(name: str) -> None:
+    m = mission.load(f"missions/paper/{name}.toml")
+    r = closed_loop.simulate(m)
+    assert rms_last(r) < 0.05
+    assert r.tension_n.min() > 0.0
+    assert_in_balls(r, m.controller)
+    if name == "time_varying_wind":
+        assert r.d_true is None
+        assert np.ptp(np.linalg.norm(r.W_n, axis=1)) < 1e-12 and np.ptp(r.W_n[:, 0]) > 1e-3
+
+
+def test_sampled_loop_converges_to_the_continuous_one() -> None:
+    """The zero-order hold delays the force by half a period on average: the gap to the continuous loop is
+    millimetres at 250 Hz and shrinks in proportion to the period."""
+    m = mission.load(BASELINE)
+    cont = closed_loop.simulate(m, duration_s=8.0)
+    gaps = []
+    for rate in (250.0, 1000.0):
+        zoh = closed_loop.simulate(m, duration_s=8.0, rate_hz=rate)
+        assert zoh.t_s.size == int(8 * rate) + 1 and zoh.t_s[1] == pytest.approx(1 / rate)
+        on_grid = np.searchsorted(zoh.t_s, cont.t_s - 1e-9)
+        gaps.append(max(np.max(np.abs(zoh.z[on_grid] - cont.z)), np.max(np.abs(zoh.xi[on_grid] - cont.xi))))
+        np.testing.assert_allclose(zoh.u[0], cont.u[0], rtol=1e-9)
+    assert gaps[0] < 1e-2 and gaps[1] < gaps[0] / 3
+
+
+def test_estimate_out_of_its_ball_is_a_domain_error() -> None:
+    m = mission.load(BASELINE)
+    xi0 = np.zeros(12)
+    xi0[0] = 1.6                                                  # ||d_T|| > d_hat_bound = 1.5
+    for rate in (None, 100.0):
+        with pytest.raises(closed_loop.ControllerDomainError, match="d_T") as info:
+            closed_loop.simulate(m, duration_s=1.0, rate_hz=rate, xi0=xi0)
+        assert info.value.t_s == 0.0 and info.value.result.t_s.size == 0
+
+
+def test_divergent_sampled_loop_stops_with_the_samples_so_far() -> None:
+    """At 3 Hz the held force destabilises the loop; the run ends with a typed error, not a traceback."""
+    m = mission.load(BASELINE)
+    with pytest.raises(closed_loop.ControllerDomainError) as info:
+        closed_loop.simulate(m, duration_s=60.0, rate_hz=3.0)
+    result = info.value.result
+    assert 0 < result.t_s.size < 181 and result.t_s[-1] < info.value.t_s
+
+
+def test_plant_field_matches_offboard_model(rng: np.random.Generator) -> None:
+    z, u, w, W, pl = (ca.SX.sym(n, k) for n, k in (("z", 12), ("u", 3), ("w", 3), ("W", 3), ("pl", 4)))
+    f = ca.Function("f", [z, u, w, W, pl], [closed_loop.plant_field(z, u, w, W, pl)])
+    params = Params(1.3, 0.5, 0.9)
+    for _ in range(100):
+        p, n = rng.normal(size=3), rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        zz = np.concatenate([p, p + params.l * n, rng.normal(size=3), rng.normal(size=3)])
+        uu, ww, WW = rng.normal(size=3) * 10, rng.normal(size=3), rng.normal(size=3)
+        np.testing.assert_allclose(np.asarray(f(zz, uu, ww, WW, [params.M, params.m, params.l, params.g])).ravel(),
+                                   dynamics(params, zz, uu, ww, WW), atol=1e-12)
+
+
+def test_sinusoidal_winds_follow_the_contract() -> None:
+    cfg = mission.load("missions/paper/time_varying_wind.toml").wind
+    winds = closed_loop.Winds(cfg)
+    for t in (0.0, 1.0, 2.5):
+        w, W = winds(t)
+        s = np.array([2.0 + 0.1 * np.cos(t), 2.0 + 0.1 * np.sin(t), 1.0])
+        np.testing.assert_allclose(W, np.linalg.norm(cfg.vehicle_force_n) * s / np.linalg.norm(s), rtol=1e-12)
+        s = np.array([1.0 + 0.1 * np.cos(t), 0.1 * np.sin(t), -1.0])
+        np.testing.assert_allclose(w, np.linalg.norm(cfg.load_force_n) * s / np.linalg.norm(s), rtol=1e-12)
+    with pytest.raises(closed_loop.ClosedLoopError):
+        closed_loop.Winds(dataclasses.replace(cfg, model="dryden"))
