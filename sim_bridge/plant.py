@@ -419,7 +419,7 @@ class Plant:
         """Integrate to t1 in segments split at the transitions, with solve_ivp's terminal events.
 
         A segment that starts on a boundary switches at once: taut with a tension <= 0 (the held force
-        jumped), or slack at full length (the jerk); not right after a switch (the state sits on the boundary then).
+        jumped), or slack at full length (the jerk); not right after a switch (the state is on the boundary).
         """
         t, y, just_switched = self._t0, self._y, False
         max_step = (t1 - t) / 8.0
@@ -430,15 +430,7 @@ class Plant:
                 y, just_switched = self._transition(t, y), self._slack
                 continue
             just_switched = False
-            rhs, event = (self._free_rhs, self._reach_event()) if self._slack else (self._taut_rhs,
-                                                                                     self._slack_event())
-            sol = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol, atol=self.params.atol,
-                            max_step=max_step, events=None if self._rigid else event)
-            if sol.status < 0:
-                raise PlantError(f"the ODE solver failed at t = {t:.6f} s: {sol.message}")
-            hit = sol.status == 1
-            t_end = float(sol.t_events[0][0]) if hit else t1
-            y = (sol.y_events[0][0] if hit else sol.y[:, -1]).tolist()
+            t_end, y, hit = self._segment(t, t1, y, max_step)
             if self._slack:
                 self._slack_time += t_end - t
             elif not hit:
@@ -456,6 +448,50 @@ class Plant:
             if self._slack:
                 self._slack_time += t1 - t
         self._y = y
+
+    def _segment(self, t: float, t1: float, y: list[float], max_step: float) -> tuple[float, list[float], bool]:
+        """Fly one mode from t toward t1; stop early at its terminal event. Returns (t_end, y_end, hit)."""
+        if self._slack and self._tau == 0.0:
+            return self._free_flight(t, t1, y)
+        rhs, event = (self._free_rhs, self._reach_event()) if self._slack else (self._taut_rhs,
+                                                                                 self._slack_event())
+        sol = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol,
+                        atol=self.params.atol, max_step=max_step, events=None if self._rigid else event)
+        if sol.status < 0:
+            raise PlantError(f"the ODE solver failed at t = {t:.6f} s: {sol.message}")
+        if sol.status == 1:
+            return float(sol.t_events[0][0]), sol.y_events[0][0].tolist(), True
+        return t1, sol.y[:, -1].tolist(), False
+
+    def _free_flight(self, t: float, t1: float, y: list[float]) -> tuple[float, list[float], bool]:
+        """Slack with a constant force (no lag): both bodies on exact parabolas; the cable reaches its length
+        at the first root of the quartic |r(s)|^2 = l^2 where it grows (polished by Newton's method)."""
+        M, m, g, u, w, W = self._M, self._m, self._g, self._u_cmd, self._w, self._W
+        a_load = [w[0] / m, w[1] / m, w[2] / m - g]
+        a_veh = [(u[0] + W[0]) / M, (u[1] + W[1]) / M, (u[2] + W[2]) / M - g]
+        r0 = [y[3 + i] - y[i] for i in range(3)]
+        s0 = [y[9 + i] - y[6 + i] for i in range(3)]
+        a = [a_veh[i] - a_load[i] for i in range(3)]
+        h = t1 - t
+        reach = math.hypot(*r0) + math.hypot(*s0) * h + 0.5 * math.hypot(*a) * h * h
+        hit_at = None
+        if reach >= self._l:
+            dot = lambda x, z: x[0] * z[0] + x[1] * z[1] + x[2] * z[2]  # noqa: E731
+            c = [dot(r0, r0) - self._l**2, 2 * dot(r0, s0), dot(s0, s0) + dot(r0, a), dot(s0, a), 0.25 * dot(a, a)]
+            quartic = np.polynomial.Polynomial(c)
+            slope = quartic.deriv()
+            for root in sorted(r.real for r in quartic.roots() if abs(r.imag) <= 1e-9 * (1 + abs(r))):
+                for _ in range(3):
+                    if slope(root) != 0.0:
+                        root -= quartic(root) / slope(root)
+                if 1e-12 * max(h, 1.0) < root <= h and slope(root) > 0.0:
+                    hit_at = float(root)
+                    break
+        s = h if hit_at is None else hit_at
+        out = [y[i] + y[6 + i] * s + 0.5 * a_load[i] * s * s for i in range(3)] \
+            + [y[3 + i] + y[9 + i] * s + 0.5 * a_veh[i] * s * s for i in range(3)] \
+            + [y[6 + i] + a_load[i] * s for i in range(3)] + [y[9 + i] + a_veh[i] * s for i in range(3)]
+        return t + s, out, hit_at is not None
 
     def _on_boundary(self, t: float, y: list[float]) -> bool:
         if self._slack:

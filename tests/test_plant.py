@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
 from offboard import mission as mission_mod
 from offboard import model
@@ -57,6 +59,18 @@ def free_flight(y0: np.ndarray, params: PlantParams, u: np.ndarray, w: np.ndarra
     p = y0[0:3] + y0[6:9] * t + 0.5 * a_load * t**2
     P = y0[3:6] + y0[9:12] * t + 0.5 * a_vehicle * t**2
     return np.concatenate([p, P, y0[6:9] + a_load * t, y0[9:12] + a_vehicle * t])
+
+
+def first_reach(flight: Callable[[float], np.ndarray], l: float, horizon: float = 5.0) -> float:
+    """The first time the distance of an exact flight(t) -> z reaches l (a scan, then Brent's method)."""
+
+    def distance(t: float) -> float:
+        z = flight(t)
+        return float(np.linalg.norm(z[3:6] - z[0:3])) - l
+
+    grid = np.linspace(0.0, horizon, 50001)
+    k = next(i for i, t in enumerate(grid) if distance(t) >= 0.0)
+    return float(brentq(distance, grid[k - 1], grid[k], xtol=1e-15, rtol=1e-15))
 
 
 def momentum(params: PlantParams, z: np.ndarray) -> np.ndarray:
@@ -173,12 +187,7 @@ def test_slack_load_falls_on_an_exact_parabola_then_the_jerk_conserves_momentum(
                              rng.normal(0, 0.5, 3)])
         u = M * (G + rng.uniform(2.0, 6.0)) * direction  # the vehicle pulls away: the cable goes taut again
         w, W = rng.normal(0, 0.3, 3), rng.normal(0, 0.3, 3)
-        # The analytic instant the distance reaches l: |r(t)|^2 = l^2 with r(t) quadratic in t.
-        a_rel = (u + W) / M - w / params.load_mass_kg
-        r0, s0 = y0[3:6] - y0[0:3], y0[9:12] - y0[6:9]
-        quartic = np.polynomial.Polynomial([r0 @ r0 - l**2, 2 * r0 @ s0, s0 @ s0 + r0 @ a_rel, s0 @ a_rel,
-                                            0.25 * a_rel @ a_rel])
-        t_hit = min(r.real for r in quartic.roots() if abs(r.imag) < 1e-9 and r.real > 0)
+        t_hit = first_reach(lambda t: free_flight(y0, params, u, w, W, t), l)
         plant = Plant(params)
         plant.reset(y0[0:3], y0[3:6], y0[6:9], y0[9:12])
         assert plant.slack
@@ -207,6 +216,46 @@ def test_slack_load_falls_on_an_exact_parabola_then_the_jerk_conserves_momentum(
         assert abs(np.linalg.norm(z[3:6] - z[0:3]) - l) < 1e-12
         assert abs((z[3:6] - z[0:3]) @ (z[9:12] - z[6:9])) < 1e-9
         assert plant.tension_n > 0
+
+
+def test_slack_flight_with_a_lagged_force_retensions_when_the_distance_reaches_l() -> None:
+    """The solver path (solve_ivp with events): the vehicle's force relaxes from hover toward a pull, exactly
+    u(t) = c + (u0 - c) exp(-t/tau); both bodies' free flight is then known in closed form."""
+    tau = 0.08
+    params = PlantParams(1.1, 0.4, 1.1, actuator_time_constant_s=tau)
+    M, m, l = params.vehicle_mass_kg, params.load_mass_kg, params.cable_length_m
+    y0 = np.array([0.0, 0.0, 0.0, 0.2, -0.1, 0.6, 0.3, 0.0, 0.5, -0.2, 0.1, 0.0])
+    u0, c = np.array([0.0, 0.0, (M + m) * G]), np.array([3.0, -2.0, 30.0])
+    w, W = np.array([0.1, 0.2, -0.1]), np.array([-0.3, 0.2, 0.1])
+
+    def flight(t: float) -> np.ndarray:
+        e = math.exp(-t / tau)
+        a_load = w / m - G * E3
+        load = np.concatenate([y0[0:3] + y0[6:9] * t + 0.5 * a_load * t**2, y0[6:9] + a_load * t])
+        drive = (c + W) / M - G * E3
+        lag = (u0 - c) / M
+        P = y0[3:6] + y0[9:12] * t + 0.5 * drive * t**2 + lag * (tau * t - tau**2 * (1 - e))
+        V = y0[9:12] + drive * t + lag * tau * (1 - e)
+        return np.concatenate([load[0:3], P, load[3:6], V])
+
+    t_hit = first_reach(flight, l)
+    plant = Plant(params)
+    plant.reset(y0[0:3], y0[3:6], y0[6:9], y0[9:12], applied_force_enu_n=u0)
+    dt = 0.004
+    while plant.time_s + dt < t_hit:
+        plant.step(dt, c, w, W)
+        np.testing.assert_allclose(plant.z, flight(plant.time_s), rtol=1e-9, atol=1e-9)
+    plant.step(dt, c, w, W)
+    assert plant.retension_count == 1 and not plant.slack
+    assert plant.slack_time_s == pytest.approx(t_hit, abs=1e-8)
+    y_hit = flight(t_hit)
+    n = (y_hit[3:6] - y_hit[0:3]) / l
+    assert plant.last_impulse_n_s == pytest.approx(m * M / (m + M) * (y_hit[9:12] - y_hit[6:9]) @ n, rel=1e-6)
+    t = plant.time_s
+    impulse_u = c * t + (u0 - c) * tau * (1 - math.exp(-t / tau))
+    external = impulse_u + (w + W - (M + m) * G * E3) * t
+    np.testing.assert_allclose(momentum(params, plant.z), momentum(params, y0) + external, atol=1e-9)
+    assert plant.cable_distance_m == pytest.approx(l, abs=1e-12)
 
 
 def test_projection_is_the_inelastic_jerk() -> None:
