@@ -585,18 +585,27 @@ class Link:
                     and msg.target_system in (0, self.system_id)
                     and msg.target_component in (0, self.component_id))
 
-        for attempt in range(retries + 1):
-            self.send(mavlink.MAVLink_command_long_message(target_system, target_component, command,
-                                                           min(attempt, 255), *values))
-            try:
-                while True:
-                    ack = await self.wait_for(matches, timeout_s)
-                    if ack.result != mavlink.MAV_RESULT_IN_PROGRESS:
-                        event = Decoder().decode(ack)
-                        assert isinstance(event, CommandAck)
-                        return event
-            except TimeoutError:
-                continue
+        acks: asyncio.Queue[mavlink.MAVLink_message] = asyncio.Queue()
+        unsubscribe = self.subscribe(lambda msg: acks.put_nowait(msg) if matches(msg) else None)
+        loop = asyncio.get_running_loop()
+        try:
+            for attempt in range(retries + 1):
+                self.send(mavlink.MAVLink_command_long_message(target_system, target_component, command,
+                                                               min(attempt, 255), *values))
+                deadline = loop.time() + timeout_s
+                while (remaining := deadline - loop.time()) > 0:
+                    try:
+                        ack = await asyncio.wait_for(acks.get(), remaining)
+                    except TimeoutError:
+                        break
+                    if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                        deadline = loop.time() + timeout_s
+                        continue
+                    event = Decoder().decode(ack)
+                    assert isinstance(event, CommandAck)
+                    return event
+        finally:
+            unsubscribe()
         raise CommandTimeout(f"no COMMAND_ACK for command {command} from {target_system}/{target_component} "
                              f"after {retries + 1} attempts")
 

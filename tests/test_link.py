@@ -1,0 +1,260 @@
+"""offboard.link: the setpoints' bytes against the MAVLink definition, decoding, frames at a hover, UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import struct
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as stock
+
+from offboard import frames, link
+from offboard.mission import load
+
+# SET_ATTITUDE_TARGET (82) as common.xml defines it: base fields in declaration order, then the extension.
+SET_ATTITUDE_TARGET_FIELDS = [("uint32_t", "time_boot_ms", 1), ("uint8_t", "target_system", 1),
+                              ("uint8_t", "target_component", 1), ("uint8_t", "type_mask", 1),
+                              ("float", "q", 4), ("float", "body_roll_rate", 1), ("float", "body_pitch_rate", 1),
+                              ("float", "body_yaw_rate", 1), ("float", "thrust", 1)]
+SET_ATTITUDE_TARGET_EXTENSIONS = [("float", "thrust_body", 3)]
+SIZES = {"uint32_t": 4, "uint8_t": 1, "float": 4}
+CODES = {"uint32_t": "I", "uint8_t": "B", "float": "f"}
+
+
+def x25(data: bytes) -> int:
+    """CRC-16/MCRF4XX, the checksum MAVLink uses (written out here, independent of pymavlink)."""
+    crc = 0xFFFF
+    for byte in data:
+        tmp = byte ^ (crc & 0xFF)
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+def wire_order(fields: list[tuple[str, str, int]]) -> list[tuple[str, str, int]]:
+    """MAVLink 2 wire order of the base fields: stable sort by element size, largest first."""
+    return sorted(fields, key=lambda f: -SIZES[f[0]])
+
+
+def crc_extra(name: str, fields: list[tuple[str, str, int]]) -> int:
+    seed = (name + " ").encode()
+    for ftype, fname, count in wire_order(fields):
+        seed += f"{ftype} {fname} ".encode() + (bytes([count]) if count > 1 else b"")
+    crc = x25(seed)
+    return (crc & 0xFF) ^ (crc >> 8)
+
+
+def expected_payload(values: dict[str, object]) -> bytes:
+    out = b""
+    for ftype, fname, count in wire_order(SET_ATTITUDE_TARGET_FIELDS) + SET_ATTITUDE_TARGET_EXTENSIONS:
+        items = values[fname] if count > 1 else [values[fname]]
+        out += struct.pack("<" + CODES[ftype] * count, *items)  # type: ignore[misc]
+    return out
+
+
+def frame_parts(frame: bytes) -> tuple[bytes, bytes, int]:
+    """(header, payload, crc) of a MAVLink 2 frame, checking its framing."""
+    assert frame[0] == 0xFD
+    length = frame[1]
+    assert len(frame) == 10 + length + 2
+    return frame[:10], frame[10:10 + length], struct.unpack("<H", frame[-2:])[0]
+
+
+def test_crc_extra_of_the_definition_excludes_the_extension() -> None:
+    assert crc_extra("SET_ATTITUDE_TARGET", SET_ATTITUDE_TARGET_FIELDS) == 49
+    assert link.SetAttitudeTargetThrustBody.crc_extra == 49
+    assert crc_extra("SET_ATTITUDE_TARGET", SET_ATTITUDE_TARGET_FIELDS + SET_ATTITUDE_TARGET_EXTENSIONS) != 49
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_thrust_body_bytes_match_the_definition(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    force = rng.normal(0.0, 6.0, 3) + np.array([0.0, 0.0, 14.0])
+    yaw = float(rng.uniform(-180, 180))
+    stamp = int(rng.integers(0, 2**32))
+    msg = link.thrust_body_setpoint(force, yaw, (20.0, 20.0, 40.0), stamp, 1, 1)
+    codec = link.Codec(7, 191)
+    header, payload, crc = frame_parts(msg.pack(codec))
+    assert header[1:] == bytes([len(payload), 0, 0, 0, 7, 191, 82, 0, 0])
+    q, thrust_body = link.force_to_thrust_body(force, yaw, (20.0, 20.0, 40.0))
+    values = {"time_boot_ms": stamp, "target_system": 1, "target_component": 1, "type_mask": 39, "q": list(q),
+              "body_roll_rate": 0.0, "body_pitch_rate": 0.0, "body_yaw_rate": 0.0,
+              "thrust": min(1.0, float(np.linalg.norm(np.clip(thrust_body, -1, 1)))),
+              "thrust_body": list(np.clip(thrust_body, -1.0, 1.0))}
+    full = expected_payload(values)
+    assert len(full) == 51
+    assert payload == full.rstrip(b"\x00") or payload == full
+    assert crc == x25(header[1:] + payload + bytes([49]))
+    # Decoded back by the link's codec, with the extension; by a stock decoder, the base fields.
+    back = link.Codec(1, 1).parse_buffer(msg.get_msgbuf())[0]
+    assert isinstance(back, link.SetAttitudeTargetThrustBody)
+    assert np.allclose(back.thrust_body, np.float32(values["thrust_body"]), atol=0)
+    assert back.type_mask == 39 and back.time_boot_ms == stamp
+    old = stock.MAVLink(None).parse_buffer(msg.get_msgbuf())[0]
+    assert old.get_type() == "SET_ATTITUDE_TARGET" and np.allclose(old.q, np.float32(q), atol=0)
+
+
+def test_truncated_extension_decodes_as_zeros() -> None:
+    """MAVLink 2 strips trailing zero bytes: a thrust along body x only ends the payload early."""
+    msg = link.SetAttitudeTargetThrustBody(5, 1, 1, 39, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5, [0.5, 0.0, 0.0])
+    _, payload, _ = frame_parts(msg.pack(link.Codec(1, 191)))
+    assert len(payload) == 43
+    back = link.Codec(1, 1).parse_buffer(msg.get_msgbuf())[0]
+    assert back.thrust_body == [0.5, 0.0, 0.0]
+
+
+def test_mavlink1_cannot_carry_the_extension() -> None:
+    msg = link.SetAttitudeTargetThrustBody(5, 1, 1, 39, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5)
+    with pytest.raises(link.LinkError):
+        msg.pack(link.Codec(1, 191), force_mavlink1=True)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_acceleration_setpoint_bytes_and_force_round_trip(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    force = rng.normal(0.0, 5.0, 3) + np.array([0.0, 0.0, 14.7])
+    mass = float(rng.uniform(0.5, 3.0))
+    msg = link.acceleration_setpoint(force, mass, 1234, 1, 1)
+    _, payload, _ = frame_parts(msg.pack(link.Codec(1, 191)))
+    # Wire order of SET_POSITION_TARGET_LOCAL_NED: time_boot_ms, x..z, vx..vz, afx..afz, yaw, yaw_rate,
+    # type_mask (uint16), target_system, target_component, coordinate_frame.
+    fields = struct.unpack("<I11fHBBB", payload.ljust(53, b"\x00"))
+    assert fields[0] == 1234 and fields[12] == 3135 and fields[15] == stock.MAV_FRAME_LOCAL_NED
+    accel_ned = np.array(fields[7:10])
+    expected = frames.enu_to_ned(force) / mass + np.array([0.0, 0.0, 9.81])
+    assert np.allclose(accel_ned, expected, rtol=1e-6, atol=1e-6)
+    back = frames.ned_to_enu(link.acceleration_ned_to_force(accel_ned, mass))
+    assert np.allclose(back, force, rtol=1e-6, atol=1e-5)
+
+
+def hover_force(mission, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    W, w = rng.normal(0.0, 0.7, 3), rng.normal(0.0, 0.3, 3)
+    u = (mission.vehicle.mass_kg + mission.load.mass_kg) * 9.81 * np.array([0.0, 0.0, 1.0]) - (W + w)
+    return u, W, w
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_hover_force_on_the_wire_in_frd_normalised(seed: int) -> None:
+    """(7b)'s u_* = (M+m) g e3 - (W+w): in thrust_body mode it travels in FRD / max_thrust_n, z negative."""
+    mission = load(None)
+    rng = np.random.default_rng(seed)
+    u, _, _ = hover_force(mission, rng)
+    yaw = float(rng.uniform(-180, 180))
+    max_thrust = np.array(mission.vehicle.max_thrust_n)
+    msg = link.thrust_body_setpoint(u, yaw, max_thrust, 0, 1, 1)
+    back = link.Codec(1, 1).parse_buffer(msg.pack(link.Codec(1, 191)))[0]
+    tb = np.array(back.thrust_body)
+    assert tb[2] < 0 and np.isclose(tb[2] * max_thrust[2], -u[2], atol=1e-5)  # up is -z body
+    # Heading yaw (ENU, from East): body forward = (cos, sin, 0) ENU, right = (sin, -cos, 0) ENU.
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    assert np.isclose(tb[0] * max_thrust[0], u[0] * c + u[1] * s, atol=1e-5)
+    assert np.isclose(tb[1] * max_thrust[1], u[0] * s - u[1] * c, atol=1e-5)
+    world = frames.ned_to_enu(link.thrust_body_to_force_ned(np.array(back.q), tb, max_thrust))
+    assert np.allclose(world, u, atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_hover_force_in_acceleration_mode_maps_back(seed: int) -> None:
+    mission = load(None, ["vehicle.output=\"acceleration\""])
+    u, _, _ = hover_force(mission, np.random.default_rng(50 + seed))
+    mass = mission.autopilot.accel_mass_kg
+    msg = link.setpoint(mission.vehicle.output, u, mission.vehicle, mass, 0, 1, 1)
+    back = stock.MAVLink(None).parse_buffer(msg.pack(link.Codec(1, 191)))[0]
+    force = frames.ned_to_enu(link.acceleration_ned_to_force(np.array([back.afx, back.afy, back.afz]), mass))
+    assert np.allclose(force, u, atol=1e-5)
+
+
+def test_decoder_tells_the_load_from_the_vehicle() -> None:
+    decoder = link.Decoder(target_system=1, target_component=1, load_system=1, load_component=25)
+    q = link.level_attitude(30.0)
+    v_ned = np.array([1.0, -2.0, 0.5])
+    v_body = frames.ned_to_frd(v_ned, q)
+    msg = stock.MAVLink_odometry_message(2_000_000, 1, 12, 1.0, 2.0, -3.0, list(q), *v_body, 0, 0, 0,
+                                         [float("nan")] + [0.0] * 20, [float("nan")] + [0.0] * 20)
+    events = {}
+    for component in (1, 25, 26):
+        frame = msg.pack(link.Codec(1, component))
+        events[component] = decoder.decode(link.Codec(9, 9).parse_buffer(frame)[0])
+    assert events[1].body == "vehicle" and events[25].body == "load" and events[26] is None
+    assert np.allclose(events[1].state.position_m, [2.0, 1.0, 3.0])
+    assert np.allclose(events[1].state.velocity_m_s, frames.ned_to_enu(v_ned), atol=1e-6)
+    assert events[25].time_s == 2.0
+
+
+def test_endpoint_urls() -> None:
+    assert link.Endpoint.parse("udpin:0.0.0.0:14540") == link.Endpoint("udpin", "0.0.0.0", 14540)
+    assert link.Endpoint.parse("udpout://127.0.0.1:14580") == link.Endpoint("udpout", "127.0.0.1", 14580)
+    assert link.Endpoint.parse("/dev/ttyACM0:921600") == link.Endpoint("serial", "/dev/ttyACM0", 921600)
+    for bad in ("udp:1.2.3.4:5", "udpin:host", "udpout:h:99999", "tcp:1:2"):
+        with pytest.raises(link.LinkError):
+            link.Endpoint.parse(bad)
+
+
+def heartbeat_frame(system: int, component: int) -> bytes:
+    return link.heartbeat_onboard().pack(link.Codec(system, component))
+
+
+def test_several_messages_per_datagram_and_bad_frames_counted() -> None:
+    async def main() -> None:
+        lk = await link.Link.open("udpin:127.0.0.1:0", 1, 191)
+        got: list[object] = []
+        lk.subscribe(got.append)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        good = heartbeat_frame(1, 1)
+        bad = bytearray(heartbeat_frame(1, 2))
+        bad[12] ^= 0xFF  # corrupt the payload: the CRC fails
+        sock.sendto(good + bytes(bad) + heartbeat_frame(1, 3) + good[:7], lk.local)
+        await lk.wait_for(lambda m: m.get_srcComponent() == 3, 2.0)
+        await asyncio.sleep(0.05)
+        assert [m.get_srcComponent() for m in got] == [1, 3]
+        assert lk.stats.rx == 2 and lk.stats.drops == 2 and lk.stats.datagrams == 1
+        assert lk.peer[1] == sock.getsockname()[1]
+        lk.send(link.heartbeat_onboard())
+        sock.settimeout(2.0)
+        reply = stock.MAVLink(None).parse_buffer(sock.recv(1000))[0]
+        assert reply.get_srcComponent() == 191 and reply.type == stock.MAV_TYPE_ONBOARD_CONTROLLER
+        sock.close()
+        lk.close()
+        with pytest.raises(link.LinkError):
+            lk.send(link.heartbeat_onboard())
+
+    asyncio.run(main())
+
+
+def test_command_long_retries_and_matches_command_and_ids() -> None:
+    async def main() -> None:
+        responder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        responder.bind(("127.0.0.1", 0))
+        responder.setblocking(False)
+        lk = await link.Link.open(f"udpout:127.0.0.1:{responder.getsockname()[1]}", 1, 191)
+        loop = asyncio.get_running_loop()
+        seen: list[object] = []
+
+        async def respond() -> None:
+            autopilot, other = link.Codec(1, 1), link.Codec(2, 1)
+            while True:
+                data, addr = await loop.sock_recvfrom(responder, 1000)
+                cmd = stock.MAVLink(None).parse_buffer(data)[0]
+                seen.append(cmd)
+                if cmd.confirmation == 0:
+                    continue  # the first attempt is lost
+                acks = [stock.MAVLink_command_ack_message(999, 0, 0, 0, 1, 191).pack(autopilot),  # other command
+                        stock.MAVLink_command_ack_message(cmd.command, 0, 0, 0, 1, 191).pack(other),  # other system
+                        stock.MAVLink_command_ack_message(cmd.command, 0, 0, 0, 1, 77).pack(autopilot),  # not us
+                        stock.MAVLink_command_ack_message(cmd.command, 5, 50, 0, 1, 191).pack(autopilot),
+                        stock.MAVLink_command_ack_message(cmd.command, 4, 0, 77, 1, 191).pack(autopilot)]
+                responder.sendto(b"".join(acks), addr)
+
+        task = asyncio.ensure_future(respond())
+        ack = await lk.command_long(1, 1, stock.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=0.2, retries=2)
+        assert ack.result == stock.MAV_RESULT_FAILED and ack.result_param2 == 77 and not ack.accepted
+        assert [m.confirmation for m in seen] == [0, 1] and seen[0].param1 == 1.0
+        with pytest.raises(link.CommandTimeout):
+            await lk.command_long(3, 1, stock.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=0.05, retries=1)
+        task.cancel()
+        lk.close()
+        responder.close()
+
+    asyncio.run(main())
