@@ -239,13 +239,17 @@ def dryden_gusts(scales: DrydenScales, airspeed_m_s: float, dt_s: float, count: 
     The frozen field is crossed at airspeed_m_s, so each component's time scale is T = L / airspeed. The
     samples are exact (their joint law is the continuous process's at those times, whatever dt_s).
     """
-    return _DrydenGenerator(scales, airspeed_m_s, dt_s).block(count, rng)
+    return _DrydenGenerator(scales, airspeed_m_s, dt_s, rng).block(count)
 
 
 class _DrydenGenerator:
-    """The three components' samplers, with the state carried from one block to the next."""
+    """The three components' samplers, with the state carried from one block to the next.
 
-    def __init__(self, scales: DrydenScales, airspeed_m_s: float, dt_s: float) -> None:
+    Each component draws from its own child stream of rng, in order, so the samples do not depend on how
+    the sequence is cut into blocks (the bridge's grid equals one long :func:`dryden_gusts` call).
+    """
+
+    def __init__(self, scales: DrydenScales, airspeed_m_s: float, dt_s: float, rng: np.random.Generator) -> None:
         if not (airspeed_m_s > 0 and math.isfinite(airspeed_m_s)):
             raise WindError(f"airspeed_m_s must be finite and > 0, got {airspeed_m_s!r}")
         if not (dt_s > 0 and math.isfinite(dt_s)):
@@ -255,12 +259,13 @@ class _DrydenGenerator:
             for i, (sigma, L) in enumerate(zip(scales.sigma_m_s, scales.length_m))
         ]
         self.states: list[Array | None] = [None, None, None]
+        self.streams = rng.spawn(3)
 
-    def block(self, count: int, rng: np.random.Generator) -> Array:
+    def block(self, count: int) -> Array:
         out = np.zeros((count, 3))
         for i, sampler in enumerate(self.samplers):
             if sampler is not None:
-                out[:, i], self.states[i] = sampler.sample(self.states[i], count, rng)
+                out[:, i], self.states[i] = sampler.sample(self.states[i], count, self.streams[i])
         return out
 
 
@@ -282,8 +287,7 @@ class DrydenWind:
         self.drag_n_s_m = (float(load_drag_n_s_m), float(vehicle_drag_n_s_m))
         shortest = min(scales.length_m) / airspeed_m_s
         self.grid_dt_s = float(grid_dt_s) if grid_dt_s is not None else min(0.01, shortest / 50.0)
-        self._generator = _DrydenGenerator(scales, airspeed_m_s, self.grid_dt_s)
-        self._rng = np.random.default_rng(seed)
+        self._generator = _DrydenGenerator(scales, airspeed_m_s, self.grid_dt_s, np.random.default_rng(seed))
         self._axes = _gust_axes(self._W_mean, self._w_mean)
         self._blocks: dict[int, tuple[Array, Array]] = {}
         self._next_block = 0
@@ -292,8 +296,8 @@ class DrydenWind:
     def _ensure(self, index: int) -> None:
         while self._next_block <= index:
             if self._next_block == 0:
-                self._last_gust = self._generator.block(1, self._rng)[0]
-            fresh = self._generator.block(BLOCK_SAMPLES, self._rng)
+                self._last_gust = self._generator.block(1)[0]
+            fresh = self._generator.block(BLOCK_SAMPLES)
             gust = np.vstack([self._last_gust, fresh]) @ self._axes  # samples k*B .. (k+1)*B, ENU
             self._last_gust = fresh[-1]
             load, vehicle = self.drag_n_s_m
