@@ -22,6 +22,7 @@ The stepping API (:class:`Plant`) is what the bridge calls at a fixed period wit
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Sequence
 
@@ -35,8 +36,9 @@ if TYPE_CHECKING:
 Array = NDArray[np.float64]
 GRAVITY_M_S2 = 9.81
 CABLE_MODELS = ("hybrid", "rigid")
-# A taut step whose tension at either end is below this margin (N) is re-integrated with event detection.
-EVENT_GUARD_N = 0.05
+# A taut step whose tension at either end is below this fraction of the load's weight is re-integrated with
+# event detection (a tension that dips below zero and back within one step would need a far larger swing).
+EVENT_GUARD_FRACTION = 0.01
 # The cable goes slack when its tension drops below -TENSION_TOL_N (rounding-level: T = 0 exactly, as in a
 # common free fall, stays taut instead of chattering between the modes).
 TENSION_TOL_N = 1e-9
@@ -233,9 +235,10 @@ class Plant:
 
     ``step(dt, force, w, W)`` holds the commanded force and both winds for dt seconds. Taut steps use one
     Dormand-Prince (5)4 solve (scipy's ``dopri5``, re-initialised per step) followed by the projection onto
-    the constraint; a step near a transition (tension within ``EVENT_GUARD_N`` of zero at either end, or
-    slack) is re-integrated with ``solve_ivp`` and terminal events (tension = 0 going down; |P - p| = l going
-    up), so transitions are located to the solver's tolerance.
+    the constraint; a step near a transition (tension below ``EVENT_GUARD_FRACTION`` of the load's weight at
+    either end, or slack) is re-integrated with ``solve_ivp`` and terminal events (tension = 0 going down;
+    |P - p| = l going up) or, slack without a lag, in closed form; transitions are located to the solver's
+    tolerance.
     """
 
     def __init__(self, params: PlantParams) -> None:
@@ -244,6 +247,7 @@ class Plant:
         self._l, self._g = params.cable_length_m, params.gravity_m_s2
         self._alpha, self._tau = params.constraint_rate_1_s, params.actuator_time_constant_s
         self._rigid = params.cable_model == "rigid"
+        self._guard_n = EVENT_GUARD_FRACTION * self._m * self._g
         self._solver = ode(self._taut_rhs).set_integrator("dopri5", rtol=params.rtol, atol=params.atol,
                                                           nsteps=10000)
         # Inputs of the step being integrated: command, applied force at its start, its start time, winds.
@@ -400,16 +404,18 @@ class Plant:
 
     def _fast_taut_step(self, t1: float) -> bool:
         """One dopri5 solve of the taut motion; False (state untouched) if the step may cross a transition."""
-        if not self._rigid and self._tension_at(self._t0, self._y) < EVENT_GUARD_N:
+        if not self._rigid and self._tension_at(self._t0, self._y) < self._guard_n:
             return False
         solver = self._solver
         solver.set_initial_value(self._y, self._t0)
-        y1 = solver.integrate(t1)
+        with warnings.catch_warnings():  # a failed solve warns; the events path below then takes the step
+            warnings.simplefilter("ignore")
+            y1 = solver.integrate(t1)
         if not solver.successful():
             return False
         raw = y1.tolist()
         y1, _ = _project(raw, self._M, self._m, self._l)
-        if not self._rigid and self._tension_at(t1, y1) < EVENT_GUARD_N:
+        if not self._rigid and self._tension_at(t1, y1) < self._guard_n:
             return False
         self._y = y1
         self._drift_m = abs(math.dist(raw[0:3], raw[3:6]) - self._l)
