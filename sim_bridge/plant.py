@@ -139,7 +139,7 @@ def _field(y: Sequence[float], u: Sequence[float], w: Sequence[float], W: Sequen
            M: float, m: float, g: float) -> list[float]:
     """Newton's second law for both bodies with the cable force T along r/|r| (T = 0: free flight)."""
     rx, ry, rz = y[3] - y[0], y[4] - y[1], y[5] - y[2]
-    k = T / math.sqrt(rx * rx + ry * ry + rz * rz)
+    k = T / math.sqrt(rx * rx + ry * ry + rz * rz) if T != 0.0 else 0.0  # slack: no direction needed
     return [y[6], y[7], y[8], y[9], y[10], y[11],
             (k * rx + w[0]) / m, (k * ry + w[1]) / m, (k * rz + w[2]) / m - g,
             (u[0] - k * rx + W[0]) / M, (u[1] - k * ry + W[1]) / M, (u[2] - k * rz + W[2]) / M - g]

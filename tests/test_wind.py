@@ -96,9 +96,10 @@ def test_dryden_scales_follow_mil_f_8785c_in_feet() -> None:
     assert dryden_scales(4.0, 1.0).length_m[2] == pytest.approx(3.048)
 
 
-@pytest.mark.parametrize("dt_s", [0.5, 1.5])
+@pytest.mark.parametrize("dt_s", [0.5, 1.5, 7.5])
 def test_dryden_statistics_do_not_depend_on_the_step(dt_s: float) -> None:
-    """2^18 samples (>= 1e5) at each of two steps: each component's standard deviation within 10 % of sigma
+    """2^18 samples (>= 1e5) at each of three steps, the last half the time scale T = L/V of about 15 s
+    (where an Euler discretisation's sigma is 15 % off): each component's standard deviation within 10 % of sigma
     and its integral scale (autocorrelation integrated to 6 L/V, times the airspeed) within 20 % of the
     model's (L for u, L/2 for v and w: see DrydenScales.integral_scale_m)."""
     airspeed = 20.0
