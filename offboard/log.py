@@ -32,8 +32,9 @@ the Unix epoch at the first record (so Foxglove replays at flight speed also for
 faster than real time); the publish time equals it (the wall clock is in /state's ``wall_s``).
 
 Crash safety: the file is written without a user-space buffer, and a chunk is finished when it holds
-``chunk_period_s`` of flight time or of wall time (default 0.5 s), or ``chunk_size`` bytes (64 KiB
-uncompressed), whichever comes first; so a kill -9 loses only the open chunk. Every complete chunk is
+``chunk_period_s`` of flight time or of wall time (default 0.5 s), or ``chunk_size`` bytes of messages (64 KiB
+uncompressed), whichever comes first, and always after a whole record; so a kill -9 loses only the open
+chunk, and never half a control period. Every complete chunk is
 then readable by a streaming reader, and :func:`recover` rewrites an indexed file from them.
 
 Metadata records (written first, so a crash keeps them): ``mission`` (the mission table as JSON),
@@ -402,8 +403,12 @@ class FlightLog:
                  chunk_size: int, chunk_period_s: float, viz_rate_hz: float | None) -> None:
         self.path = path
         self._file = _DirectFile(path)
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+        # Chunks are finished here, after whole records (mcap's own size limit is only a backstop), so that a
+        # crash never leaves half a control period behind.
+        self._writer = Writer(self._file, chunk_size=4 * chunk_size, compression=CompressionType.ZSTD,
                               index_types=INDEX_TYPES)
+        self._chunk_size = chunk_size
+        self._chunk_bytes = 0
         self._writer.start(profile="", library=f"slungload {__version__}")
         self._channels = {topic: self._register(topic, schema) for topic, schema in CHANNELS.items()}
         self._sequence = dict.fromkeys(CHANNELS, 0)
@@ -477,7 +482,9 @@ class FlightLog:
 
     def _put(self, topic: str, log_ns: int, message: dict[str, Any]) -> None:
         self._sequence[topic] += 1
-        self._writer.add_message(self._channels[topic], log_ns, encode(message), log_ns, self._sequence[topic])
+        data = encode(message)
+        self._chunk_bytes += len(data)
+        self._writer.add_message(self._channels[topic], log_ns, data, log_ns, self._sequence[topic])
 
     def record(self, sample: LogSample) -> None:
         """Write one control period: /state, /desired, /control, /estimates, and what the sample carries."""
@@ -557,9 +564,10 @@ class FlightLog:
         if self._chunk_t0 is None:
             self._chunk_t0 = t
         now = time.perf_counter()
-        if t - self._chunk_t0 >= self._chunk_period_s or now - self._chunk_wall0 >= self._chunk_period_s:
+        if (t - self._chunk_t0 >= self._chunk_period_s or now - self._chunk_wall0 >= self._chunk_period_s
+                or self._chunk_bytes >= self._chunk_size):
             self._writer.flush()
-            self._chunk_t0, self._chunk_wall0 = None, now
+            self._chunk_t0, self._chunk_wall0, self._chunk_bytes = None, now, 0
 
     def event(self, t: float | None, level: str | int, text: str) -> None:
         """Write a foxglove.Log message on /log at flight time t (None: the last record's time).

@@ -94,10 +94,14 @@ def load(log_path: str | Path) -> FlightData:
         raise LogError(f"{path}: no /state message (not a slungload flight log, or nothing survived)")
     desired, control, estimates = (_by_time(topic[n]) for n in ("/desired", "/control", "/estimates"))
     tension, link = _by_time(topic["/tension"]), _by_time(topic["/link"])
+    whole = [row["t"] in desired and row["t"] in estimates for row in states]
+    kept = whole.index(False) if False in whole else len(whole)
+    if any(whole[kept:]):
+        raise LogError(f"{path}: /desired or /estimates lack records for some /state times")
+    states = states[:kept]  # a truncated log may end in half a record (if another tool rechunked it)
+    if not states:
+        raise LogError(f"{path}: no complete record")
     t = [row["t"] for row in states]
-    missing = [name for name, rows in (("/desired", desired), ("/estimates", estimates)) if any(tk not in rows for tk in t)]
-    if missing:
-        raise LogError(f"{path}: {', '.join(missing)} lack records for some /state times")
     last = estimates[t[-1]]
     xi_last = [x for key in ("d_T", "D_T", "d_tau", "D_tau") for x in last[key]]
     columns = Columns(
