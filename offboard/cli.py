@@ -9,10 +9,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 from typing import Callable, NoReturn, Sequence
 
 from offboard import mission as mission_mod
-from offboard import preflight
+from offboard import console, preflight, simulation
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_FAILSAFE = 0, 1, 2, 3
 
@@ -76,6 +77,53 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    overrides = args.overrides + ([f"sim.duration_s={args.duration!r}"] if args.duration is not None else [])
+    m, _ = load_checked(args.mission, overrides)
+    if args.rate is not None and not args.rate > 0:
+        raise BadInput(f"--rate: must be > 0 Hz, got {args.rate}")
+    outcome = simulation.run(m, rate_hz=args.rate, log_path=args.log, quiet=args.quiet)
+    console.write_metrics(args.metrics, outcome.metrics)
+    if not args.quiet:
+        console.summary(outcome.metrics)
+        if outcome.log_path:
+            print(f"  log: {outcome.log_path}")
+    if outcome.failsafe:
+        print(f"aborted: {outcome.failsafe}", file=sys.stderr)
+        return EXIT_FAILSAFE
+    return EXIT_OK
+
+
+def cmd_review(args: argparse.Namespace) -> int:
+    from offboard import review
+    from offboard.log import LogError, recover
+
+    path = Path(args.log)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such log file")
+    try:
+        if args.recover:
+            found = recover(path, args.recover)
+            state = "complete" if found.complete else "truncated: every complete chunk kept"
+            print(f"recovered {len(found.messages)} messages from {path} ({state}) into {args.recover}")
+            path = Path(args.recover)
+        metrics = review.review(path, plots_dir=args.plots, metrics_out=args.metrics)
+    except LogError as exc:
+        raise BadInput(str(exc)) from None
+    console.summary(metrics)
+    if args.plots:
+        print(f"  figures: {args.plots}")
+    return EXIT_OK
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    _add_mission_options(p)
+    p.add_argument("--duration", type=float, metavar="SECONDS", help="override sim.duration_s")
+    p.add_argument("--metrics", metavar="OUT.json", help="write the contract's metrics as JSON")
+    p.add_argument("--log", metavar="OUT.mcap", help="write the flight log (MCAP)")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="slungload", description="Offboard control of a slung load under unknown wind, "
                      "after the paper's dynamic backstepping law.")
@@ -85,6 +133,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true", help="treat warnings (broken assumptions) as errors")
     _add_mission_options(p)
     p.set_defaults(run=cmd_check)
+    p = sub.add_parser("sim", help="offline closed loop: the controller and the simulated plant, no network")
+    p.add_argument("mission", help="mission file (TOML)")
+    _add_run_options(p)
+    p.add_argument("--rate", type=float, metavar="HZ", help="sample the law with a zero-order hold at this rate, "
+                   "as the app does (default: the continuous-time law)")
+    p.set_defaults(run=cmd_sim)
+    p = sub.add_parser("review", help="recompute the metrics from a flight log and draw the review figures")
+    p.add_argument("log", metavar="LOG.mcap", help="flight log written by sim or fly")
+    p.add_argument("--plots", metavar="DIR", help="write the PNG figures into this directory")
+    p.add_argument("--metrics", metavar="OUT.json", help="write the recomputed metrics as JSON")
+    p.add_argument("--recover", metavar="FIXED.mcap", help="first rewrite a truncated log (after a crash) as an "
+                   "indexed file, then review that")
+    p.set_defaults(run=cmd_review)
     return parser
 
 

@@ -244,6 +244,7 @@ class Mission:
     faults: Faults = field(default_factory=Faults)
     sim: Sim = field(default_factory=Sim)
     source: str = field(default="<mission>", compare=False)
+    table: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)  # as parsed, overrides applied
 
 
 def _convert(source: str, name: str, hint: Any, value: Any) -> Any:
@@ -293,7 +294,7 @@ def _build(cls: type, table: Any, source: str, prefix: str, overlay: dict[str, A
     if not isinstance(table, dict):
         raise MissionError(source, prefix.rstrip("."), f"must be a table, got {table!r}")
     hints = get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("source", "table")}
     for name in table:
         if name not in fields:
             raise MissionError(source, prefix + name, "unknown key")
@@ -361,7 +362,7 @@ def from_table(table: dict[str, Any], source: str = "<mission>") -> Mission:
     sections = {k: v for k, v in table.items() if k != "controller"}
     mission = _build(Mission, sections, source, "")
     built = _build(Controller, controller, source, "controller.", overlay=dict(gains))
-    mission = dataclasses.replace(mission, controller=built, source=source)
+    mission = dataclasses.replace(mission, controller=built, source=source, table=table)
     if mission.name == "mission" and source not in ("<mission>", "<default>"):
         mission = dataclasses.replace(mission, name=Path(source).stem)
     return mission
@@ -396,7 +397,7 @@ def describe() -> list[tuple[str, str, str]]:
     def walk(cls: type, prefix: str) -> None:
         hints = get_type_hints(cls)
         for f in dataclasses.fields(cls):
-            if f.name == "source":
+            if f.name in ("source", "table"):
                 continue
             if dataclasses.is_dataclass(hints[f.name]):
                 walk(hints[f.name], prefix + f.name + ".")

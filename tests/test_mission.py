@@ -25,7 +25,7 @@ def leaf_keys():
     def walk(cls, prefix):
         hints = get_type_hints(cls)
         for f in dataclasses.fields(cls):
-            if f.name == "source":
+            if f.name in ("source", "table"):
                 continue
             if dataclasses.is_dataclass(hints[f.name]):
                 walk(hints[f.name], prefix + f.name + ".")

@@ -1,0 +1,85 @@
+"""`slungload sim`: the offline closed loop of a mission, its metrics and (optionally) its flight log.
+
+The same controller as the app, against the simulated plant, without the link: a difference between `sim`
+and `fly` is the link's. Metrics come from the samples exactly as logged, so `review` of the log recomputes
+the same numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from offboard import closed_loop, console
+from offboard import mission as mission_mod
+from offboard.log import FlightLog, LogSample
+from offboard.metrics import FlightSamples, compute_metrics
+from offboard.trajectory import from_mission as trajectory_from_mission
+from offboard.trajectory import horizon
+
+
+@dataclass(frozen=True)
+class SimOutcome:
+    """What a run produced: the contract's metrics and why it was aborted (None: it was not)."""
+
+    metrics: dict[str, Any]
+    failsafe: str | None
+    log_path: Path | None
+
+
+def desired_path(m: mission_mod.Mission, points: int = 400) -> np.ndarray:
+    """Points of the desired load path over its horizon, for the log's 3-D scene."""
+    traj = trajectory_from_mission(m.trajectory)
+    t0, t1 = horizon(traj, m.sim.duration_s)
+    return traj.jet(np.linspace(t0, t1, points), 0)[0]
+
+
+def _samples(result: closed_loop.ClosedLoopResult) -> FlightSamples:
+    return FlightSamples(t_s=result.t_s, load_position_m=result.z[:, 0:3], desired_position_m=result.desired_m,
+                         estimates_final=result.xi[-1], tension_n=result.tension_n, d_true=result.d_true,
+                         D_true=result.D_true)
+
+
+def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoopResult, failsafe: str | None,
+               rate_hz: float | None) -> FlightSamples:
+    jets = trajectory_from_mission(m.trajectory).jet(result.t_s, 4)
+    with FlightLog.open(path, m.table, output=m.vehicle.output, desired_path_m=desired_path(m)) as log:
+        mode = f"sampled at {rate_hz:g} Hz" if rate_hz else "continuous-time law"
+        log.event(0.0, "info", f"sim {m.name}: offline closed loop, {mode}")
+        for k, t in enumerate(result.t_s):
+            log.record(LogSample(t=float(t), z=result.z[k], p_star=jets[:, k], u_enu=result.u[k], xi=result.xi[k],
+                                 d_true=result.d_true, D_true=result.D_true,
+                                 tension_true=float(result.tension_n[k]), slack_true=bool(result.tension_n[k] <= 0),
+                                 wall_s=result.wall_s * (k + 1) / len(result.t_s)))
+        if failsafe:
+            log.event(float(result.t_s[-1]), "error", f"aborted: {failsafe}")
+        samples = log.flight_samples()
+        log.write_metrics(compute_metrics(samples, wall_s=result.wall_s))
+    return samples
+
+
+def run(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: float | None = None,
+        log_path: str | Path | None = None, quiet: bool = False) -> SimOutcome:
+    """Simulate a validated mission; write its log when asked; never lose the samples to an abort."""
+    duration = m.sim.duration_s if duration_s is None else duration_s
+    display = console.Progress(duration, quiet)
+    failsafe = None
+    try:
+        result = closed_loop.simulate(m, duration_s=duration, rate_hz=rate_hz,
+                                      progress=lambda t, e: display.update(t, e))
+    except closed_loop.ControllerDomainError as exc:
+        result, failsafe = exc.result, f"controller domain left at t = {exc.t_s:.3f} s: {exc.reason}"
+    finally:
+        display.done()
+    if len(result.t_s) and failsafe is None:
+        slack_s = float(np.sum(np.diff(result.t_s)[result.tension_n[:-1] <= 0]))
+        if slack_s > m.sim.max_slack_s:
+            failsafe = f"cable slack for {slack_s:.3f} s, beyond sim.max_slack_s = {m.sim.max_slack_s:g} s"
+    path = None if log_path is None else Path(log_path)
+    if not len(result.t_s):
+        return SimOutcome({"duration_s": 0.0}, failsafe, None)
+    samples = _write_log(path, m, result, failsafe, rate_hz) if path else _samples(result)
+    return SimOutcome(compute_metrics(samples, wall_s=result.wall_s), failsafe, path)
