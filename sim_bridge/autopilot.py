@@ -32,10 +32,12 @@ current attitude. For acceleration, force and hold/land commands the attitude se
 
 Clock and flight: the boot clock advances one step (1/telemetry_hz, rounded to a whole microsecond) per
 :meth:`Autopilot.tick`. The physics stays frozen at the mission's initial state until the vehicle is armed
-and in OFFBOARD for the first time; that moment is t = 0 (the COMMAND_ACK that completes it carries the
-boot time of t = 0 in ms in ``result_param2``; telemetry stamped T describes the state at
-t = T - that time). A disarm in flight is accepted (PX4 would refuse it without the force flag) and freezes
-the simulation where it is: the emulator models no ground or crash. Deviations from PX4 are named here.
+and in OFFBOARD for the first time; t = 0 is the first step after that acknowledgement (the COMMAND_ACK that
+completes it carries the boot time of t = 0 in ms in ``result_param2``; telemetry stamped T describes the
+state at t = T - that time, and the first physics step waits, in lockstep, for the setpoint answering the
+telemetry of t = 0). The sensor noise generator is re-seeded at t = 0, so a flight's noise does not depend
+on how long the bridge waited before it. A disarm in flight is accepted (PX4 would refuse it without the
+force flag) and freezes the simulation where it is: the emulator models no ground or crash. Deviations from PX4 are named here.
 """
 
 from __future__ import annotations
@@ -149,7 +151,7 @@ class Autopilot:
     Every method returns the frames to send (bytes, already packed from the right component).
     """
 
-    def __init__(self, mission: Mission, noise_rng: np.random.Generator | None = None) -> None:
+    def __init__(self, mission: Mission) -> None:
         ap = mission.autopilot
         self.mission = mission
         self.step_us = max(1, round(1e6 / ap.telemetry_hz))
@@ -164,7 +166,7 @@ class Autopilot:
         self.home_ned = frames.enu_to_ned(P)
         self.yaw_ned = frames.yaw_enu_to_ned(math.radians(mission.vehicle.yaw_deg))
         self.q = link.level_attitude(mission.vehicle.yaw_deg)
-        self.rng = noise_rng if noise_rng is not None else np.random.default_rng(mission.plant.noise_seed)
+        self.rng = np.random.default_rng(mission.plant.noise_seed)
         self.armed = False
         self.mode = MODE_HOLD
         self.t0_k: int | None = None            # step of t = 0 (the first armed OFFBOARD)
@@ -192,12 +194,12 @@ class Autopilot:
 
     @property
     def flying(self) -> bool:
-        return self.t0_k is not None and not self.frozen
+        return self.t0_k is not None and self.k >= self.t0_k and not self.frozen
 
     @property
     def time_s(self) -> float:
         """Flight time t (0 until the flight starts)."""
-        return 0.0 if self.t0_k is None else (self.k - self.t0_k) * self.dt
+        return 0.0 if self.t0_k is None else max(0, self.k - self.t0_k) * self.dt
 
     @property
     def mode_name(self) -> str:
@@ -331,7 +333,7 @@ class Autopilot:
 
     def _maybe_start(self) -> None:
         if self.t0_k is None and self.armed and self.mode == MODE_OFFBOARD:
-            self.t0_k = self.k
+            self.t0_k = self.k + 1
             self.statustext(f"offboard flight started, t = 0 at {self.t0_boot_ms} ms", MAV.MAV_SEVERITY_INFO)
 
     def _set_interval(self, msg_id: int, interval_us: float, target_component: int) -> int:
@@ -436,6 +438,8 @@ class Autopilot:
         elif self.mode == MODE_OFFBOARD:
             self._check_offboard_loss()
         self.k += 1
+        if self.k == self.t0_k:  # the noise of a flight does not depend on how long the bridge waited for it
+            self.rng = np.random.default_rng(self.mission.plant.noise_seed)
         self._telemetry()
         return self.drain()
 
