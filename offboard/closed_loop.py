@@ -313,8 +313,9 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
         zs[k], xis[k], us[k] = z, xi, u
         if k + 1 < n:
             h = period / substeps
-            for j in range(substeps):
-                z = _rk4(run.plant, z, u, run.winds, float(t[k]) + j * h, h)
+            with np.errstate(over="ignore", invalid="ignore"):     # a diverging loop ends as non-finite
+                for j in range(substeps):
+                    z = _rk4(run.plant, z, u, run.winds, float(t[k]) + j * h, h)
             xi = xi_next
         if progress is not None and t[k] >= next_report:
             progress(float(t[k]), float(np.linalg.norm(zs[k, 0:3] - jets[0, k])))

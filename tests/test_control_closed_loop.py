@@ -94,12 +94,13 @@ def test_estimate_out_of_its_ball_is_a_domain_error() -> None:
 
 
 def test_divergent_sampled_loop_stops_with_the_samples_so_far() -> None:
-    """At 3 Hz the held force destabilises the loop; the run ends with a typed error, not a traceback."""
+    """At 1 Hz the held force destabilises the loop; the run ends with a typed error, not a traceback."""
     m = mission.load(BASELINE)
     with pytest.raises(closed_loop.ControllerDomainError) as info:
-        closed_loop.simulate(m, duration_s=60.0, rate_hz=3.0)
+        closed_loop.simulate(m, duration_s=60.0, rate_hz=1.0)
     result = info.value.result
-    assert 0 < result.t_s.size < 181 and result.t_s[-1] < info.value.t_s
+    assert "not finite" in info.value.reason
+    assert 0 < result.t_s.size < 60 and result.t_s[-1] < info.value.t_s
 
 
 def test_plant_field_matches_offboard_model(rng: np.random.Generator) -> None:

@@ -127,9 +127,20 @@ class Controller:
 
     def step(self, z: Array, xi: Array, jet: Array, dt: float) -> tuple[Array, Array]:
         """One sampled period of the app: the force to hold over [t, t + dt) and the estimator state at
-        t + dt (xi integrated over the period by one explicit Euler step with the state sampled at t)."""
+        t + dt: xi integrated over the period by one explicit Euler step with the state sampled at t, then
+        each estimate put back into its closed ball. In continuous time the projection keeps the balls
+        invariant (28b), but where the raw update is large its inward pull at the sphere is weak (of the
+        order of delta^2 / ||update||), so an Euler step alone can overshoot; the radial clip is the
+        discrete-time counterpart of that invariance and keeps xi in the law's domain."""
         u, xi_dot = self.evaluate_into(z, xi, jet)
-        return u.copy(), np.asarray(xi, dtype=float) + dt * xi_dot
+        nxt = np.asarray(xi, dtype=float) + dt * xi_dot
+        g = self.gains
+        for block, radius in enumerate((g.d_hat_bound, g.D_hat_bound, g.d_hat_bound, g.D_hat_bound)):
+            part = nxt[3 * block: 3 * block + 3]
+            size = float(np.linalg.norm(part))
+            if size > radius:
+                part *= radius / size
+        return u.copy(), nxt
 
     def diagnostics(self, z: Array, xi: Array, jet: Array) -> dict[str, Array | float]:
         """The canonical thrust T_3 of (62), ||T3d|| of (36) (>= epsilon in the domain) and x6 of (81)."""
