@@ -214,7 +214,7 @@ def _draw_inputs(axes: Sequence[Axes], data: FlightData, eq: tuple[Array, Array]
         ax.set_ylabel("force (N)")
         if len(axes) == 1 and not isinstance(eq, str):
             ax.plot([], [], color="0.3", ls="--", label=r"$u_{*+}$ of (7b)")
-        ax.legend(ncol=2, loc="upper right")
+        ax.legend(ncol=2, loc="best")
     if isinstance(eq, str):
         axes[-1].text(0.99, 0.02, f"$u_{{*+}}$ not drawn: {eq}", transform=axes[-1].transAxes, ha="right",
                       va="bottom", fontsize=8, color="0.4")
@@ -264,8 +264,8 @@ def _draw_estimates(axes: Sequence[Axes], data: FlightData) -> None:
         _draw_estimate(ax, data, index, name, data.d_true if truth_name == "d" else data.D_true, truth_name)
 
 
-def _save(fig: Figure, path: Path) -> Path:
-    fig.savefig(path)
+def _save(fig: Figure, path: Path, dpi: float | None = None) -> Path:
+    fig.savefig(path, dpi=dpi or "figure")
     plt.close(fig)
     return path
 
@@ -294,6 +294,8 @@ def figures(data: FlightData, plots_dir: str | Path) -> list[Path]:
             written.append(_save(fig, out / f"{name}.png"))
         fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True, layout="constrained")
         _draw_estimates(axes.ravel(), data)
+        for ax in axes.ravel():
+            ax.label_outer()
         fig.suptitle(f"{title}: disturbance estimates (solid) and truth (dashed)")
         written.append(_save(fig, out / "estimates.png"))
         written.append(summary(data, out / "summary.png", eq))
@@ -312,7 +314,7 @@ def summary(data: FlightData, png: str | Path, eq: tuple[Array, Array] | str | N
         _draw_tension(fig.add_subplot(grid[2, 0]), data)
         _draw_estimates([fig.add_subplot(grid[2, k]) for k in range(1, 5)], data)
         fig.suptitle(f"{data.name}: {data.path.name}" + ("" if data.complete else " (truncated)"), fontsize=13)
-        return _save(fig, Path(png))
+        return _save(fig, Path(png), dpi=100)
 
 
 def review(log_path: str | Path, plots_dir: str | Path | None = None, metrics_out: str | Path | None = None) -> dict[str, Any]:
