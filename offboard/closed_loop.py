@@ -187,7 +187,7 @@ class _Run:
 
 def simulate(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: float | None = None,
              progress: Progress | None = None, controller: Controller | None = None, rtol: float = 1e-8,
-             atol: float = 1e-9, method: str = "LSODA", substeps: int = 2, chunk_s: float = 1.0,
+             atol: float = 1e-9, method: str = "LSODA", substeps: int = 2, progress_every_s: float = 1.0,
              xi0: Array | None = None) -> ClosedLoopResult:
     """Run the closed loop (84) of a mission from t = 0 for ``duration_s`` (default sim.duration_s).
 
@@ -197,12 +197,12 @@ def simulate(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz
     duration_s : simulated seconds; default ``m.sim.duration_s``.
     rate_hz : None: the continuous-time law, samples at ``m.sim.sample_hz``; a rate: the zero-order-hold
         loop of the app at that rate, samples at the rate.
-    progress : ``progress(t_sim: float, error_m: float) -> None``, called about every ``chunk_s`` of
-        simulated time with the load's position error at that time.
+    progress : ``progress(t_sim: float, error_m: float) -> None``, called every ``progress_every_s`` of
+        simulated time with the load's position error at about that time.
     controller : a prebuilt Controller (default: ``Controller.from_mission(m)``, compiled when possible).
     rtol, atol, method : solve_ivp's tolerances and method (continuous mode).
     substeps : Runge-Kutta steps per control period (sampled mode).
-    chunk_s : the continuous mode integrates in chunks of this length (progress, domain checks).
+    progress_every_s : simulated seconds between progress reports.
     xi0 : the estimator state at t = 0 (default zeros, as in the paper's simulations).
 
     Raises ControllerDomainError (with the samples so far) when the law's domain is left.
@@ -210,12 +210,15 @@ def simulate(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz
     run = _Run(m, controller, np.zeros(12) if xi0 is None else np.asarray(xi0, dtype=float))
     duration = m.sim.duration_s if duration_s is None else duration_s
     if rate_hz is not None:
-        return _simulate_sampled(run, duration, rate_hz, substeps, progress)
-    return _simulate_continuous(run, duration, m.sim.sample_hz, progress, rtol, atol, method, chunk_s)
+        return _simulate_sampled(run, duration, rate_hz, substeps, progress, progress_every_s)
+    return _simulate_continuous(run, duration, m.sim.sample_hz, progress, rtol, atol, method, progress_every_s)
 
 
 def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress: Progress | None, rtol: float,
-                         atol: float, method: str, chunk_s: float) -> ClosedLoopResult:
+                         atol: float, method: str, progress_every_s: float) -> ClosedLoopResult:
+    """One solve_ivp call over the whole run (restarts would cost LSODA its step size and order): progress
+    is reported from the field's evaluations as simulated time advances, the balls are watched by a
+    terminal event, a non-finite state makes the integrator fail."""
     start = time.perf_counter()
     field_fn, jac_fn = closed_loop_functions()
     field = compiled.BufferedFunction(compiled.compile_function(field_fn)[0] if run.ctrl.compiled else field_fn)
@@ -224,15 +227,18 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
     plant = np.array([run.plant.M, run.plant.m, run.plant.l, run.plant.g])
     for f in (field, jac):
         f.inputs[4][:], f.inputs[5][:] = prm, plant
-    count = 0
+    count, next_report = 0, progress_every_s
 
     def load(f: compiled.BufferedFunction, t: float, y: Array) -> None:
         w, W = run.winds(t)
         f(y, run.traj.jet(t, 4).ravel(), w, W)
 
     def rhs(t: float, y: Array) -> Array:
-        nonlocal count
+        nonlocal count, next_report
         count += 1
+        if progress is not None and t >= next_report:
+            progress(float(next_report), float(np.linalg.norm(y[0:3] - run.traj.jet(t, 0)[0])))
+            next_report += progress_every_s * max(1.0, math.floor((t - next_report) / progress_every_s) + 1)
         load(field, t, y)
         return field.outputs[0].copy()
 
@@ -240,37 +246,39 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
         load(jac, t, y)
         return jac.outputs[0].reshape(24, 24, order="F").copy()
 
+    g = run.ctrl.gains
+    radii = np.array([g.d_hat_bound, g.D_hat_bound, g.d_hat_bound, g.D_hat_bound]) * (1 + BALL_TOLERANCE)
+
+    def leaves_a_ball(t: float, y: Array) -> float:
+        if not g.estimators:
+            return 1.0
+        return float(np.min(radii - np.linalg.norm(y[12:24].reshape(4, 3), axis=1)))
+
+    leaves_a_ball.terminal = True  # type: ignore[attr-defined]
+    leaves_a_ball.direction = -1  # type: ignore[attr-defined]
+
     n_samples = int(math.floor(duration * sample_hz + 1e-9)) + 1
     t_eval = np.arange(n_samples) / sample_hz
-    y = np.concatenate([run.z0, run.xi0])
-    reason = _domain_reason(run.ctrl, y)
+    y0 = np.concatenate([run.z0, run.xi0])
+    reason = _domain_reason(run.ctrl, y0)
     if reason is not None:
         raise ControllerDomainError(reason, 0.0, _finish(run, [t_eval[:0]], [np.zeros((0, 24))], start, 0))
-    ts, ys = [t_eval[:1]], [y[None, :]]
-    t0 = 0.0
     kwargs = {"jac": jacobian} if method in ("LSODA", "BDF", "Radau") else {}
-    while t0 < duration - 1e-12:
-        t1 = min(duration, t0 + chunk_s)
-        inside = t_eval[(t_eval > t0 + 1e-12) & (t_eval <= t1 + 1e-12)]
-        eval_at = np.unique(np.append(inside, t1))
-        sol = solve_ivp(rhs, (t0, t1), y, method=method, t_eval=eval_at, rtol=rtol, atol=atol, **kwargs)
-        keep = np.isin(eval_at, inside)
-        states = sol.y.T
-        reason = "the integrator failed: " + sol.message if not sol.success else None
-        for k in range(states.shape[0]):
-            reason = reason or _domain_reason(run.ctrl, states[k])
-            if reason is not None:
-                good = np.arange(states.shape[0]) < k
-                ts.append(sol.t[good & keep[:states.shape[0]]])
-                ys.append(states[good & keep[:states.shape[0]]])
-                t_bad = float(sol.t[k]) if k < sol.t.size else t0
-                raise ControllerDomainError(reason, t_bad, _finish(run, ts, ys, start, count))
-        ts.append(sol.t[keep])
-        ys.append(states[keep])
-        y, t0 = states[-1], t1
-        if progress is not None:
-            progress(t1, float(np.linalg.norm(y[0:3] - run.traj.jet(t1, 0)[0])))
-    return _finish(run, ts, ys, start, count)
+    with np.errstate(over="ignore", invalid="ignore"):
+        sol = solve_ivp(rhs, (0.0, duration), y0, method=method, t_eval=t_eval, rtol=rtol, atol=atol,
+                        events=leaves_a_ball, **kwargs)
+    states = sol.y.T
+    finite = np.all(np.isfinite(states), axis=1)
+    good = int(np.argmin(finite)) if not np.all(finite) else states.shape[0]
+    if sol.status == 1 and sol.t_events[0].size:
+        t_bad = float(sol.t_events[0][0])
+        reason = _domain_reason(run.ctrl, sol.y_events[0][0]) or "an estimate left its ball"
+    elif sol.status != 0 or good < states.shape[0]:
+        t_bad = float(sol.t[good]) if good < sol.t.size else float(sol.t[-1]) if sol.t.size else 0.0
+        reason = f"the state or an estimate is not finite ({sol.message})"
+    if reason is not None:
+        raise ControllerDomainError(reason, t_bad, _finish(run, [sol.t[:good]], [states[:good]], start, count))
+    return _finish(run, [sol.t], [states], start, count)
 
 
 def _finish(run: _Run, ts: list[Array], ys: list[Array], start: float, count: int,
@@ -294,8 +302,8 @@ def _rk4(plant: Params, z: Array, u: Array, winds: Winds, t: float, h: float) ->
     return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
-                      progress: Progress | None) -> ClosedLoopResult:
+def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int, progress: Progress | None,
+                      progress_every_s: float) -> ClosedLoopResult:
     start = time.perf_counter()
     period = 1.0 / rate_hz
     n = int(math.floor(duration * rate_hz + 1e-9)) + 1
@@ -303,7 +311,7 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
     jets = run.traj.jet(t, 4)
     zs, xis, us = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 3))
     z, xi = run.z0.copy(), run.xi0.copy()
-    next_report = 1.0
+    next_report = progress_every_s
     for k in range(n):
         reason = _domain_reason(run.ctrl, np.concatenate([z, xi]))
         if reason is not None:
@@ -317,7 +325,7 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
                 for j in range(substeps):
                     z = _rk4(run.plant, z, u, run.winds, float(t[k]) + j * h, h)
             xi = xi_next
-        if progress is not None and t[k] >= next_report:
+        if progress is not None and t[k] >= next_report - 1e-9:
             progress(float(t[k]), float(np.linalg.norm(zs[k, 0:3] - jets[0, k])))
-            next_report += 1.0
+            next_report += progress_every_s
     return _finish(run, [t], [np.hstack([zs, xis])], start, n, [us])
