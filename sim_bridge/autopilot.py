@@ -497,9 +497,11 @@ class Autopilot:
     def _telemetry(self) -> None:
         steps_per_s = max(1, round(1e6 / self.step_us))
         if self.k % steps_per_s == 1 % steps_per_s:
-            self._send(self._heartbeat())
+            # The load's first: a ground station that keeps "the latest HEARTBEAT" (pymavlink's mavutil, so
+            # MAVProxy) then reads the autopilot's, and its PX4 mode names keep working.
             self._send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
                                                      MAV.MAV_STATE_ACTIVE, 3), load=True)
+            self._send(self._heartbeat())
         vehicle = self._builders(load=False)
         sent_state = False
         for msg_id in self._periods["vehicle"]:
