@@ -7,13 +7,16 @@ Exit codes (CONTRACT.md): 0 success, 2 bad input (one line on stderr naming the 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import os
 import sys
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, NoReturn, Sequence
 
+from offboard import app, console, preflight, simulation, sitl
 from offboard import mission as mission_mod
-from offboard import console, preflight, simulation
+from offboard.link import LinkError
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_FAILSAFE = 0, 1, 2, 3
 
@@ -116,6 +119,41 @@ def cmd_review(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_fly(args: argparse.Namespace) -> int:
+    overrides = args.overrides + ([f"sim.duration_s={args.duration!r}"] if args.duration is not None else [])
+    m, _ = load_checked(args.mission, overrides)
+    if args.connect and (args.sitl or args.lockstep or args.realtime):
+        raise BadInput("--connect flies a real autopilot: --sitl, --lockstep and --realtime do not apply")
+    if args.load_connect and not args.connect:
+        raise BadInput("--load-connect needs --connect")
+    log_path = Path(args.log) if args.log else default_log_path(m)
+    if args.connect:
+        result = asyncio.run(app.fly(m, args.connect, load_url=args.load_connect, log_path=log_path,
+                                     quiet=args.quiet))
+    else:
+        result = asyncio.run(sitl.fly_in_sitl(m, args.mission, overrides, lockstep=not args.realtime,
+                                              log_path=log_path, quiet=args.quiet))
+    console.write_metrics(args.metrics, result.metrics)
+    figure = sitl.summary_figure(log_path)
+    if not args.quiet:
+        console.summary(result.metrics)
+        print(f"  log: {log_path}" + (f"\n  summary: {figure}" if figure else ""))
+    if result.failsafe:
+        print(f"{'aborted' if result.exit_code == EXIT_FAILSAFE else 'failed'}: {result.failsafe}", file=sys.stderr)
+    return result.exit_code
+
+
+def default_log_path(m: mission_mod.Mission) -> Path:
+    """flights/<UTC time>-<mission name>.mcap in the working directory."""
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    return Path("flights") / f"{stamp}-{m.name}.mcap"
+
+
+def cmd_sitl(args: argparse.Namespace) -> int:
+    m, _ = load_checked(args.mission, args.overrides)
+    return asyncio.run(sitl.serve_alone(m, args.listen, args.connect, args.lockstep))
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     _add_mission_options(p)
     p.add_argument("--duration", type=float, metavar="SECONDS", help="override sim.duration_s")
@@ -139,6 +177,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, metavar="HZ", help="sample the law with a zero-order hold at this rate, "
                    "as the app does (default: the continuous-time law)")
     p.set_defaults(run=cmd_sim)
+    p = sub.add_parser("fly", help="fly a mission over MAVLink: in the SITL bridge (default) or --connect URL")
+    p.add_argument("mission", nargs="?", help="mission file (TOML); none: the embedded default in the SITL")
+    _add_run_options(p)
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--sitl", action="store_true", help="start the SITL bridge on loopback (the default)")
+    where.add_argument("--connect", metavar="URL", help="an external autopilot: udpin:HOST:PORT, "
+                       "udpout:HOST:PORT or DEVICE:BAUD")
+    p.add_argument("--load-connect", metavar="URL", help="the load's state from a second link")
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true", help="SITL physics steps with the app (the default)")
+    clock.add_argument("--realtime", action="store_true", help="SITL physics on the wall clock")
+    p.set_defaults(run=cmd_fly)
+    p = sub.add_parser("sitl", help="the SITL bridge alone, for other clients (a ground station, an SDK)")
+    p.add_argument("mission", nargs="?", help="mission file (TOML); none: the embedded default")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--listen", metavar="udpin:HOST:PORT", help="wait for the peer's first packet")
+    where.add_argument("--connect", metavar="udpout:HOST:PORT", help="send first (as PX4's SITL to port 14540)")
+    p.add_argument("--lockstep", action="store_true", help="step when the answering setpoint arrives")
+    _add_mission_options(p)
+    p.set_defaults(run=cmd_sitl)
     p = sub.add_parser("review", help="recompute the metrics from a flight log and draw the review figures")
     p.add_argument("log", metavar="LOG.mcap", help="flight log written by sim or fly")
     p.add_argument("--plots", metavar="DIR", help="write the PNG figures into this directory")
@@ -154,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args))
-    except (mission_mod.MissionError, BadInput) as exc:
+    except (mission_mod.MissionError, BadInput, LinkError, sitl.SitlError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

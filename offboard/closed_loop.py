@@ -141,7 +141,7 @@ def closed_loop_functions() -> tuple[ca.Function, ca.Function]:
     return field, jac
 
 
-def _domain_reason(ctrl: Controller, y: Array) -> str | None:
+def domain_reason(ctrl: Controller, y: Array) -> str | None:
     """Why (z, xi) is outside the law's domain, or None."""
     if not np.all(np.isfinite(y)):
         return "the state or an estimate is not finite"
@@ -260,7 +260,7 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
     n_samples = int(math.floor(duration * sample_hz + 1e-9)) + 1
     t_eval = np.arange(n_samples) / sample_hz
     y0 = np.concatenate([run.z0, run.xi0])
-    reason = _domain_reason(run.ctrl, y0)
+    reason = domain_reason(run.ctrl, y0)
     if reason is not None:
         raise ControllerDomainError(reason, 0.0, _finish(run, [t_eval[:0]], [np.zeros((0, 24))], start, 0))
     kwargs = {"jac": jacobian} if method in ("LSODA", "BDF", "Radau") else {}
@@ -272,7 +272,7 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
     good = int(np.argmin(finite)) if not np.all(finite) else states.shape[0]
     if sol.status == 1 and sol.t_events[0].size:
         t_bad = float(sol.t_events[0][0])
-        reason = _domain_reason(run.ctrl, sol.y_events[0][0]) or "an estimate left its ball"
+        reason = domain_reason(run.ctrl, sol.y_events[0][0]) or "an estimate left its ball"
     elif sol.status != 0 or good < states.shape[0]:
         t_bad = float(sol.t[good]) if good < sol.t.size else float(sol.t[-1]) if sol.t.size else 0.0
         reason = f"the state or an estimate is not finite ({sol.message})"
@@ -313,7 +313,7 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
     z, xi = run.z0.copy(), run.xi0.copy()
     next_report = progress_every_s
     for k in range(n):
-        reason = _domain_reason(run.ctrl, np.concatenate([z, xi]))
+        reason = domain_reason(run.ctrl, np.concatenate([z, xi]))
         if reason is not None:
             raise ControllerDomainError(reason, float(t[k]), _finish(run, [t[:k]], [np.hstack([zs[:k], xis[:k]])],
                                                                      start, k, [us[:k]]))

@@ -186,6 +186,7 @@ class Link:
     load_component: int = key(25, in_range(1, 255), "component the load's ODOMETRY comes from")
     rate_hz: float = key(250.0, positive, "control loop rate")
     telemetry_timeout_s: float = key(0.1, positive, "no fresh state for this long: hold")
+    tension_warn_n: float = key(0.5, non_negative, "warn when the predicted cable tension (5) falls below this")
 
 
 @dataclass(frozen=True)
