@@ -145,7 +145,13 @@ PAPER_GAINS: dict[str, float] = {
     "k_Dtau": 5.0, "proj_delta": 0.1,
 }
 # Named gain sets (controller.gain_set); each satisfies every constraint of the paper (preflight checks it).
-GAIN_SETS: dict[str, dict[str, float]] = {"paper": PAPER_GAINS}
+# "fast": the baseline's RMS error over the last 20 s of 60 s falls from about 21 mm to under 1 mm, continuous
+# or sampled at 250 Hz (offboard.control; docs/estimators.md): faster d_T adaptation, wider saturations.
+FAST_GAINS: dict[str, float] = {
+    **PAPER_GAINS, "sigma_p": 8.0, "kd": 1.0, "sigma_d": 3.0, "V_bar_2": 15.0, "k_dT": 60.0, "k_DT": 10.0,
+    "k_dtau": 20.0, "k_Dtau": 20.0,
+}
+GAIN_SETS: dict[str, dict[str, float]] = {"paper": PAPER_GAINS, "fast": FAST_GAINS}
 
 
 @dataclass(frozen=True)
