@@ -6,8 +6,9 @@ Two modes:
   solve_ivp (LSODA by default, given the exact Jacobian of the closed-loop field from CasADi's AD), sampled at
   ``sim.sample_hz``;
 - sampled (``rate_hz`` given): as the app does, u = u_cl(t_k, z_k, xi_k) held over each period and xi
-  integrated over the period by one Euler step (Controller.step); the plant over each period by classical
-  Runge-Kutta (4 stages, ``substeps`` per period) with the force held; samples at the rate.
+  integrated over the period by one Euler step (Controller.step, as the app calls it); the plant over each
+  period by classical Runge-Kutta (``substeps`` steps per period, compiled) with the force held; samples at
+  the rate.
 
 Winds: "constant" (w = wind.load_force_n on the load, W = wind.vehicle_force_n on the vehicle) and the paper's
 "sinusoidal" winds of simulation (5): F(t) = |F| s(t) / |s(t)|, s(t) = direction + amplitude (cos(omega t),
@@ -34,7 +35,7 @@ from offboard import mission as mission_mod
 from offboard import preflight, trajectory
 from offboard.control import compiled, law
 from offboard.control.controller import Controller
-from offboard.model import Params, disturbances, dynamics, tension
+from offboard.model import disturbances, tension
 
 Array = NDArray[np.float64]
 Progress = Callable[[float, float], None]
@@ -289,17 +290,27 @@ def _finish(run: _Run, ts: list[Array], ys: list[Array], start: float, count: in
     return run.result(t, y[:, :12], y[:, 12:], u, time.perf_counter() - start, count)
 
 
-def _rk4(plant: Params, z: Array, u: Array, winds: Winds, t: float, h: float) -> Array:
-    """One classical Runge-Kutta step of the plant (4) with the force u held."""
-    def f(tt: float, zz: Array) -> Array:
-        w, W = winds(tt)
-        return dynamics(plant, zz, u, w, W)
+@lru_cache(maxsize=4)
+def plant_step_function(substeps: int) -> ca.Function:
+    """The plant (4) over one control period with the force held: ``substeps`` classical Runge-Kutta steps.
+    Inputs (z, u, w[3 x (2 substeps + 1)], W[same], plant, period): the winds at the stage times
+    t + j period / (2 substeps), j = 0 .. 2 substeps."""
+    z, u, plant, period = ca.SX.sym("z", 12), ca.SX.sym("u", 3), ca.SX.sym("plant", 4), ca.SX.sym("period")
+    stages = 2 * substeps + 1
+    w, W = ca.SX.sym("w", 3, stages), ca.SX.sym("W", 3, stages)
+    h = period / substeps
+    x = z
+    for j in range(substeps):
+        def f(zz: ca.SX, k: int) -> ca.SX:
+            return plant_field(zz, u, w[:, 2 * j + k], W[:, 2 * j + k], plant)
 
-    k1 = f(t, z)
-    k2 = f(t + h / 2, z + h / 2 * k1)
-    k3 = f(t + h / 2, z + h / 2 * k2)
-    k4 = f(t + h, z + h * k3)
-    return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        k1 = f(x, 0)
+        k2 = f(x + h / 2 * k1, 1)
+        k3 = f(x + h / 2 * k2, 1)
+        k4 = f(x + h * k3, 2)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function(f"plant_rk4_{substeps}", [z, u, w, W, plant, period], [x],
+                       ["z", "u", "w", "W", "plant", "period"], ["z_next"])
 
 
 def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int, progress: Progress | None,
@@ -311,6 +322,12 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
     jets = run.traj.jet(t, 4)
     zs, xis, us = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 3))
     z, xi = run.z0.copy(), run.xi0.copy()
+    base = plant_step_function(substeps)
+    step = compiled.BufferedFunction(compiled.compile_function(base)[0] if run.ctrl.compiled else base)
+    step.inputs[4][:] = [run.plant.M, run.plant.m, run.plant.l, run.plant.g]
+    step.inputs[5][:] = period
+    stage_offsets = np.arange(2 * substeps + 1) * period / (2 * substeps)
+    winds_w, winds_W = np.zeros((2 * substeps + 1, 3)), np.zeros((2 * substeps + 1, 3))
     next_report = progress_every_s
     for k in range(n):
         reason = domain_reason(run.ctrl, np.concatenate([z, xi]))
@@ -320,10 +337,9 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
         u, xi_next = run.ctrl.step(z, xi, jets[:, k], period)
         zs[k], xis[k], us[k] = z, xi, u
         if k + 1 < n:
-            h = period / substeps
-            with np.errstate(over="ignore", invalid="ignore"):     # a diverging loop ends as non-finite
-                for j in range(substeps):
-                    z = _rk4(run.plant, z, u, run.winds, float(t[k]) + j * h, h)
+            for j, offset in enumerate(stage_offsets):
+                winds_w[j], winds_W[j] = run.winds(float(t[k]) + offset)
+            z = step(z, u, winds_w.ravel(), winds_W.ravel())[0].copy()   # (3, stages) column-major
             xi = xi_next
         if progress is not None and t[k] >= next_report - 1e-9:
             progress(float(t[k]), float(np.linalg.norm(zs[k, 0:3] - jets[0, k])))
