@@ -46,6 +46,7 @@ from offboard.frames import enu_to_ned, slung_state
 from offboard.log import FlightLog, LinkHealth, LogSample
 from offboard.metrics import compute_metrics
 from offboard.model import Params, disturbances, tension
+from offboard.review import FAILSAFE_PREFIX
 from offboard.simulation import desired_path
 from offboard.trajectory import from_mission as trajectory_from_mission
 
@@ -250,7 +251,7 @@ class Flight:
         """A failsafe: stop the law (nothing more is sent) and let the flight's coroutine command HOLD."""
         if self.failsafe is None and not self.finished.done():
             self.failsafe = reason
-            self.log.event(self._now_t(), "error", f"failsafe: {reason}")
+            self.log.event(self._now_t(), "error", FAILSAFE_PREFIX + reason)
             self.finished.set_result(None)
 
     def finish(self) -> None:
@@ -408,7 +409,7 @@ def _metrics(log: FlightLog, failsafe: str | None) -> dict[str, Any]:
         metrics = compute_metrics(log.flight_samples(), wall_s=log.wall_s)
     except Exception:  # no record at t >= 0: nothing flew
         metrics = {"duration_s": 0.0}
-    metrics["failsafe"] = failsafe
+    metrics["failsafe"] = metrics.get("failsafe") or failsafe
     for key in ("setpoints_sent", "setpoint_rate_hz", "loop_period_p99_ms", "telemetry_gaps"):
         metrics.setdefault(key, None)
     if metrics.get("wall_s") is not None and not math.isfinite(metrics["wall_s"]):

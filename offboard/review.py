@@ -73,6 +73,10 @@ class FlightData:
     mission: dict[str, Any] | None
     name: str
     complete: bool
+    failsafe: str | None = None
+
+
+FAILSAFE_PREFIX = "failsafe: "
 
 
 def _by_time(rows: list[dict[str, Any]]) -> dict[float, dict[str, Any]]:
@@ -88,7 +92,7 @@ def load(log_path: str | Path) -> FlightData:
     path = Path(log_path)
     found = read_stream(path)
     topic = {name: list(iter_topic(found.messages, found.channels, name))
-             for name in ("/state", "/desired", "/control", "/estimates", "/tension", "/link")}
+             for name in ("/state", "/desired", "/control", "/estimates", "/tension", "/link", "/log")}
     states = sorted(topic["/state"], key=lambda row: row["t"])
     if not states:
         raise LogError(f"{path}: no /state message (not a slungload flight log, or nothing survived)")
@@ -126,12 +130,19 @@ def load(log_path: str | Path) -> FlightData:
         tension_true=np.array([num(tension.get(tk, empty)["true_n"]) for tk in t], dtype=float),
         tension_predicted=np.array([num(tension.get(tk, empty)["predicted_n"]) for tk in t], dtype=float),
         slack=np.array([bool(tension.get(tk, empty)["slack"]) for tk in t]),
-        mission=mission if isinstance(mission, dict) else None, name=name, complete=found.complete)
+        mission=mission if isinstance(mission, dict) else None, name=name, complete=found.complete,
+        failsafe=next((row["message"].removeprefix(FAILSAFE_PREFIX) for row in topic["/log"]
+                       if str(row.get("message", "")).startswith(FAILSAFE_PREFIX)), None))
 
 
 def metrics_of(data: FlightData) -> dict[str, Any]:
-    """The contract's metrics from the logged states (wall_s: the wall clock stamped on the last record)."""
-    return compute_metrics(samples_from_columns(data.columns), wall_s=data.columns.wall_s[-1])
+    """The contract's metrics from the logged states (wall_s: the wall clock stamped on the last record).
+    A flight's failsafe is the first one its records carry, else the first "failsafe: REASON" event: a
+    failsafe that stops the law (stale telemetry, the autopilot leaving OFFBOARD) comes with no new record."""
+    metrics = compute_metrics(samples_from_columns(data.columns), wall_s=data.columns.wall_s[-1])
+    if "failsafe" in metrics and metrics["failsafe"] is None:
+        metrics["failsafe"] = data.failsafe
+    return metrics
 
 
 # --------------------------------------------------------------------------------------------- equilibrium

@@ -44,7 +44,7 @@ def _samples(result: closed_loop.ClosedLoopResult) -> FlightSamples:
 
 
 def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoopResult, failsafe: str | None,
-               rate_hz: float | None) -> FlightSamples:
+               rate_hz: float | None) -> dict[str, Any]:
     jets = trajectory_from_mission(m.trajectory).jet(result.t_s, 4)
     with FlightLog.open(path, m.table, output=m.vehicle.output, desired_path_m=desired_path(m)) as log:
         mode = f"sampled at {rate_hz:g} Hz" if rate_hz else "continuous-time law"
@@ -56,9 +56,9 @@ def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoo
                                  wall_s=result.wall_s * (k + 1) / len(result.t_s)))
         if failsafe:
             log.event(float(result.t_s[-1]), "error", f"aborted: {failsafe}")
-        samples = log.flight_samples()
-        log.write_metrics(compute_metrics(samples, wall_s=result.wall_s))
-    return samples
+        metrics = compute_metrics(log.flight_samples(), wall_s=log.wall_s)
+        log.write_metrics(metrics)
+    return metrics
 
 
 def run(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: float | None = None,
@@ -81,5 +81,6 @@ def run(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: flo
     path = None if log_path is None else Path(log_path)
     if not len(result.t_s):
         return SimOutcome({"duration_s": 0.0}, failsafe, None)
-    samples = _write_log(path, m, result, failsafe, rate_hz) if path else _samples(result)
-    return SimOutcome(compute_metrics(samples, wall_s=result.wall_s), failsafe, path)
+    if path:
+        return SimOutcome(_write_log(path, m, result, failsafe, rate_hz), failsafe, path)
+    return SimOutcome(compute_metrics(_samples(result), wall_s=result.wall_s), failsafe, None)
