@@ -127,3 +127,15 @@ def test_sinusoidal_winds_follow_the_contract() -> None:
         np.testing.assert_allclose(w, np.linalg.norm(cfg.load_force_n) * s / np.linalg.norm(s), rtol=1e-12)
     with pytest.raises(closed_loop.ClosedLoopError):
         closed_loop.Winds(dataclasses.replace(cfg, model="dryden"))
+
+
+@pytest.mark.parametrize("rate_hz", [None, 250.0])
+def test_fast_gain_set_tracks_to_millimetres(rate_hz: float | None) -> None:
+    """The 'fast' set (every constraint of the paper kept, `slungload check` passes) brings the baseline's
+    RMS error over the last 20 s below 5 mm, in continuous time and sampled at 250 Hz as the app runs."""
+    m = mission.load(BASELINE, ["controller.gain_set=fast"])
+    assert m.controller.k_dT == mission.GAIN_SETS["fast"]["k_dT"]
+    r = closed_loop.simulate(m, rate_hz=rate_hz)
+    assert rms_last(r) < 0.005 and r.error_m[-1] < 0.005
+    assert r.tension_n.min() > 0.0
+    assert_in_balls(r, m.controller)
