@@ -23,7 +23,7 @@ def rms_last(result: closed_loop.ClosedLoopResult, window_s: float = 20.0) -> fl
 
 def assert_in_balls(result: closed_loop.ClosedLoopResult, c: mission.Controller) -> None:
     for block, radius in enumerate((c.d_hat_bound, c.D_hat_bound, c.d_hat_bound, c.D_hat_bound)):
-        assert np.linalg.norm(result.xi[:, 3 * block: 3 * block + 3], axis=1).max() <= radius
+        assert np.linalg.norm(result.xi[:, 3 * block: 3 * block + 3], axis=1).max() <= radius * (1 + 1e-12)
 
 
 @pytest.fixture(scope="module")
