@@ -126,13 +126,10 @@ class Codec(mavlink.MAVLink):
             return msg
         size = SetAttitudeTargetThrustBody.extension.size
         base = mavlink.MAVLink_set_attitude_target_message.unpacker.size
-        thrust_body = SetAttitudeTargetThrustBody.extension.unpack(_extension_bytes(msg, base, size))
-        full = SetAttitudeTargetThrustBody(msg.time_boot_ms, msg.target_system, msg.target_component,
-                                           msg.type_mask, msg.q, msg.body_roll_rate, msg.body_pitch_rate,
-                                           msg.body_yaw_rate, msg.thrust, thrust_body)
-        for name in ("_msgbuf", "_payload", "_crc", "_header", "_signed", "_link_id"):
-            setattr(full, name, getattr(msg, name))
-        return full
+        msg.__class__ = SetAttitudeTargetThrustBody  # the same fields, plus the extension
+        msg._fieldnames = SetAttitudeTargetThrustBody.fieldnames
+        msg.thrust_body = list(SetAttitudeTargetThrustBody.extension.unpack(_extension_bytes(msg, base, size)))
+        return msg
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +74,8 @@ VEHICLE_STREAMS = {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG
                    MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, MAV.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
                    MAV.MAVLINK_MSG_ID_HOME_POSITION: 0.0, MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0}
 LOAD_STREAMS = {MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_WINCH_STATUS: "tel"}
+STATE_MESSAGES = frozenset((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
+                            MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, MAV.MAVLINK_MSG_ID_WINCH_STATUS))
 NAN21 = [math.nan] + [0.0] * 20
 
 
@@ -182,6 +185,10 @@ class Autopilot:
         self._periods = {"vehicle": self._default_periods(VEHICLE_STREAMS),
                          "load": self._default_periods(LOAD_STREAMS)}
         self._out: list[bytes] = []
+        self._builders = self._make_builders()
+        self._steps_per_s = max(1, round(1e6 / self.step_us))
+        self._rotation: np.ndarray | None = None
+        self._max_thrust = np.array(mission.vehicle.max_thrust_n, dtype=float)
 
     # ---- clock -----------------------------------------------------------------------------------------------
     @property
@@ -353,7 +360,7 @@ class Autopilot:
         return MAV.MAV_RESULT_ACCEPTED
 
     def _request_message(self, msg: MAV.MAVLink_message, msg_id: int, to_load: bool) -> None:
-        build = self._builders(load=to_load).get(msg_id)
+        build = self._builders["load" if to_load else "vehicle"].get(msg_id)
         if build is None:
             self._ack(msg, MAV.MAV_RESULT_UNSUPPORTED, to_load)
             return
@@ -381,18 +388,19 @@ class Autopilot:
         if msg.type_mask & MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
             self._refuse("rates", "attitude setpoint refused: attitude ignored")
             return
-        q = np.array(msg.q, dtype=float)
-        if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 0.5:
+        q = [float(v) for v in msg.q]
+        norm = math.sqrt(sum(v * v for v in q))
+        if not all(map(math.isfinite, q)) or norm < 0.5:
             self._refuse("q", "attitude setpoint refused: bad quaternion")
             return
         if msg.type_mask & link.THRUST_BODY_SET:
-            thrust_body = np.array(getattr(msg, "thrust_body", (0.0, 0.0, 0.0)), dtype=float)
+            thrust_body = [float(v) for v in getattr(msg, "thrust_body", (0.0, 0.0, 0.0))]
         else:
-            thrust_body = np.array([0.0, 0.0, -float(msg.thrust)])
-        if not np.all(np.isfinite(thrust_body)):
+            thrust_body = [0.0, 0.0, -float(msg.thrust)]
+        if not all(map(math.isfinite, thrust_body)):
             self._refuse("thrust", "attitude setpoint refused: thrust not finite")
             return
-        self._accept(Command(q_wxyz=q / np.linalg.norm(q), thrust_body=np.clip(thrust_body, -1.0, 1.0)),
+        self._accept(Command(q_wxyz=np.array(q) / norm, thrust_body=np.clip(thrust_body, -1.0, 1.0)),
                      msg.time_boot_ms)
 
     def _on_position_target(self, msg: MAV.MAVLink_message) -> None:
@@ -464,7 +472,8 @@ class Autopilot:
             thrust_body = np.array([0.0, 0.0, -np.linalg.norm(force_ned) / self.mission.vehicle.max_thrust_n[2]])
         tau = self.mission.plant.attitude_time_constant_s
         self.q = q_sp.copy() if tau <= 0 else slerp(self.q, q_sp, 1.0 - math.exp(-self.dt / tau))
-        return frames.ned_to_enu(link.thrust_body_to_force_ned(self.q, thrust_body, self.mission.vehicle.max_thrust_n))
+        self._rotation = frames.quaternion_to_matrix(self.q)  # also rotates the odometry's velocity
+        return frames.ned_to_enu(self._rotation @ (thrust_body * self._max_thrust))
 
     def _world_force_ned(self) -> np.ndarray:
         cmd = self.command
@@ -490,58 +499,53 @@ class Autopilot:
         return link.acceleration_ned_to_force(accel, self.mission.autopilot.accel_mass_kg)
 
     # ---- telemetry -------------------------------------------------------------------------------------------
-    def _due(self, kind: str, msg_id: int) -> bool:
-        period = self._periods[kind].get(msg_id, 0)
-        return period > 0 and self.k % period == 0
-
     def _telemetry(self) -> None:
-        steps_per_s = max(1, round(1e6 / self.step_us))
-        if self.k % steps_per_s == 1 % steps_per_s:
+        if self.k % self._steps_per_s == 1 % self._steps_per_s:
             # The load's first: a ground station that keeps "the latest HEARTBEAT" (pymavlink's mavutil, so
             # MAVProxy) then reads the autopilot's, and its PX4 mode names keep working.
-            self._send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                     MAV.MAV_STATE_ACTIVE, 3), load=True)
+            self._send(self._load_heartbeat(), load=True)
             self._send(self._heartbeat())
-        vehicle = self._builders(load=False)
         sent_state = False
-        for msg_id in self._periods["vehicle"]:
-            if self._due("vehicle", msg_id):
-                self._send(vehicle[msg_id]())
-                sent_state |= msg_id in (MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
-                                         MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
-        load = self._builders(load=True)
-        for msg_id in self._periods["load"]:
-            if self._due("load", msg_id):
-                self._send(load[msg_id](), load=True)
-                sent_state = True
+        k = self.k
+        for kind, load in (("vehicle", False), ("load", True)):
+            builders = self._builders[kind]
+            for msg_id, period in self._periods[kind].items():
+                if period > 0 and k % period == 0:
+                    self._send(builders[msg_id](), load)
+                    sent_state = sent_state or msg_id in STATE_MESSAGES
         if sent_state:
             self.telemetry_stamp_ms = self.boot_ms
         self._noisy = None
 
-    def _builders(self, load: bool) -> dict:
-        if load:
-            return {MAV.MAVLINK_MSG_ID_ODOMETRY: self._load_odometry, MAV.MAVLINK_MSG_ID_WINCH_STATUS: self._winch,
-                    MAV.MAVLINK_MSG_ID_HEARTBEAT: lambda: MAV.MAVLink_heartbeat_message(
-                        MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0, MAV.MAV_STATE_ACTIVE, 3)}
-        return {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
-                MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude,
-                MAV.MAVLINK_MSG_ID_ODOMETRY: self._vehicle_odometry, MAV.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
-                MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
-                MAV.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
-                MAV.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
-                MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
-                MAV.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat}
+    def _make_builders(self) -> dict[str, dict[int, Callable[[], MAV.MAVLink_message]]]:
+        return {"load": {MAV.MAVLINK_MSG_ID_ODOMETRY: self._load_odometry, MAV.MAVLINK_MSG_ID_WINCH_STATUS: self._winch,
+                         MAV.MAVLINK_MSG_ID_HEARTBEAT: self._load_heartbeat},
+                "vehicle": {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+                            MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude,
+                            MAV.MAVLINK_MSG_ID_ODOMETRY: self._vehicle_odometry,
+                            MAV.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+                            MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+                            MAV.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
+                            MAV.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+                            MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+                            MAV.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat}}
+
+    def _load_heartbeat(self) -> MAV.MAVLink_message:
+        return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             MAV.MAV_STATE_ACTIVE, 3)
 
     _noisy: tuple[np.ndarray, ...] | None = None
 
     def measured(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(P, V, p, v) in NED with the plant's sensor noise, drawn once per step (shared by its messages)."""
         if self._noisy is None:
-            plant, cfg = self.plant, self.mission.plant
-            values = [frames.enu_to_ned(x) for x in (plant.vehicle_position_m, plant.vehicle_velocity_m_s,
-                                                     plant.load_position_m, plant.load_velocity_m_s)]
-            sigmas = (cfg.position_noise_m, cfg.velocity_noise_m_s) * 2
-            self._noisy = tuple(x + self.rng.normal(0.0, s, 3) if s > 0 else x for x, s in zip(values, sigmas))
+            cfg = self.mission.plant
+            z_ned = self.plant.z.reshape(4, 3) @ frames.ENU_TO_NED.T   # rows p, P, v, V in NED
+            if cfg.position_noise_m > 0 or cfg.velocity_noise_m_s > 0:
+                sigma = np.repeat([[cfg.position_noise_m], [cfg.position_noise_m], [cfg.velocity_noise_m_s],
+                                   [cfg.velocity_noise_m_s]], 3, axis=1)
+                z_ned = z_ned + self.rng.normal(0.0, 1.0, (4, 3)) * sigma
+            self._noisy = (z_ned[1], z_ned[3], z_ned[0], z_ned[2])
         return self._noisy  # type: ignore[return-value]
 
     def _heartbeat(self) -> MAV.MAVLink_message:
@@ -561,7 +565,9 @@ class Autopilot:
 
     def _vehicle_odometry(self) -> MAV.MAVLink_message:
         P, V, _, _ = self.measured()
-        v_body = frames.ned_to_frd(V, self.q)
+        if self._rotation is None:
+            self._rotation = frames.quaternion_to_matrix(self.q)
+        v_body = self._rotation.T @ V
         return MAV.MAVLink_odometry_message(self.boot_us, MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD,
                                             *map(float, P), [float(x) for x in self.q], *map(float, v_body),
                                             0.0, 0.0, 0.0, NAN21, NAN21, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
@@ -574,11 +580,12 @@ class Autopilot:
                                             NAN21, NAN21, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
 
     def _winch(self) -> MAV.MAVLink_message:
-        plant = self.plant
-        rel = plant.vehicle_position_m - plant.load_position_m
-        distance = float(np.linalg.norm(rel))
-        speed = float(np.dot(rel, plant.vehicle_velocity_m_s - plant.load_velocity_m_s) / max(distance, 1e-9))
-        return MAV.MAVLink_winch_status_message(self.boot_us, distance, speed, float(plant.tension_n) / G,
+        """The true cable: distance |P - p|, its rate, and the tension (kg of force, the message's unit)."""
+        y = self.plant.z
+        rel, rel_v = y[3:6] - y[0:3], y[9:12] - y[6:9]
+        distance = math.sqrt(float(rel @ rel))
+        speed = float(rel @ rel_v) / max(distance, 1e-9)
+        return MAV.MAVLink_winch_status_message(self.boot_us, distance, speed, self.plant.tension_n / G,
                                                 math.nan, math.nan, 0, MAV.MAV_WINCH_STATUS_HEALTHY)
 
     def _sys_status(self) -> MAV.MAVLink_message:
