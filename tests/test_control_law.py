@@ -7,6 +7,7 @@ u_cl of (82) against the physical plant (4) of offboard.model."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -103,7 +104,8 @@ def test_printed_sign_of_73c_breaks_the_lyapunov_decrease() -> None:
         base = np.asarray(omega_2(*(x[b] for b in law.X6_BLOCKS), prm)).ravel()
         scale = rng.uniform(0.5, 1.5) * g.gamma_theta / (g.k_omega * g.gamma_omega)
         x["omega"] = base - scale * np.cross(x["n"], n_cl)
-        args = [*(x[b] for b in law.X6_BLOCKS), in_ball(rng, g.d_bound), in_ball(rng, g.D_bound), rng.normal(size=3), prm]
+        d, D = in_ball(rng, g.d_bound), in_ball(rng, g.D_bound)
+        args = [*(x[b] for b in law.X6_BLOCKS), d, D, rng.normal(size=3), prm]
         positive += float(printed(*args)[0]) > 0
         assert float(fixed(*args)[0]) <= 1e-12
     assert positive >= 50, positive
@@ -192,7 +194,7 @@ def test_estimators_off_freezes_xi(rng: np.random.Generator) -> None:
     assert np.all(xi_dot == 0.0)
 
 
-def test_compiled_law_equals_interpreted(tmp_path: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch,
+def test_compiled_law_equals_interpreted(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                          rng: np.random.Generator) -> None:
     monkeypatch.setenv("SLUNGLOAD_CACHE_DIR", str(tmp_path))
     g = gains("mixed")
@@ -220,3 +222,16 @@ def test_gains_from_mission_use_the_controllers_belief() -> None:
     assert vec[law.PARAM_NAMES.index("inv_V_bar_1")] == pytest.approx(1 / 1.5)
     base = Gains.from_mission(mission.load("missions/paper/baseline.toml"))
     assert (base.M, base.m, base.l) == (1.1, 0.4, 1.1)
+
+
+def test_without_a_compiler_the_interpreted_law_is_used(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                       rng: np.random.Generator) -> None:
+    monkeypatch.setenv("SLUNGLOAD_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "no-such-c-compiler")
+    ctrl = Controller(gains("paper"))
+    assert not ctrl.compiled and not list(tmp_path.iterdir())
+    z = np.array([7.0, 7, 7, 7, 7, 8.1, 0, 0, 0, 0, 0, 0])
+    jet = rng.normal(size=(5, 3))
+    u, xi_dot = ctrl.evaluate(z, np.zeros(12), jet)
+    ref = law.law_function()(z, np.zeros(12), jet.ravel(), gains("paper").vector())
+    np.testing.assert_allclose(u, np.asarray(ref[0]).ravel(), rtol=1e-14)
