@@ -223,7 +223,9 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
     start = time.perf_counter()
     field_fn, jac_fn = closed_loop_functions()
     field = compiled.BufferedFunction(compiled.compile_function(field_fn)[0] if run.ctrl.compiled else field_fn)
-    jac = compiled.BufferedFunction(compiled.compile_function(jac_fn)[0] if run.ctrl.compiled else jac_fn)
+    # LSODA asks for the Jacobian a few hundred times per run: interpreted it costs about 0.5 ms a call,
+    # while compiling its ~56,000 instructions would take gcc half a minute.
+    jac = compiled.BufferedFunction(jac_fn)
     prm = run.ctrl.gains.vector()
     plant = np.array([run.plant.M, run.plant.m, run.plant.l, run.plant.g])
     for f in (field, jac):
