@@ -420,11 +420,16 @@ class _Serial:
     running: bool = True
 
     def start(self, loop: asyncio.AbstractEventLoop, feed: Callable[[bytes], None]) -> None:
-        def read() -> None:
-            while self.running:
-                data = self.port.recv(512)
-                if data:
-                    loop.call_soon_threadsafe(feed, bytes(data))
+        serial = self.port.port  # pyserial's Serial under mavserial
+
+        def read() -> None:  # block for one byte (at most the port's timeout), then take what is waiting
+            try:
+                while self.running:
+                    first = serial.read(1)
+                    if first:
+                        loop.call_soon_threadsafe(feed, bytes(first + serial.read(serial.in_waiting)))
+            except Exception:  # the port was closed under the reader, or the device went away
+                self.running = False
 
         def write() -> None:
             while (data := self.outgoing.get()) is not None:

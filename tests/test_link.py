@@ -258,3 +258,58 @@ def test_command_long_retries_and_matches_command_and_ids() -> None:
         responder.close()
 
     asyncio.run(main())
+
+
+def test_messages_iterator_yields_in_order() -> None:
+    async def main() -> None:
+        lk = await link.Link.open("udpin:127.0.0.1:0", 1, 191)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+        async def collect() -> list[int]:
+            got = []
+            async for msg in lk.messages():
+                got.append(msg.get_srcComponent())
+                if len(got) == 3:
+                    return got
+            return got
+
+        task = asyncio.ensure_future(collect())
+        await asyncio.sleep(0.01)
+        sock.sendto(heartbeat_frame(1, 5) + heartbeat_frame(1, 6), lk.local)
+        sock.sendto(heartbeat_frame(1, 7), lk.local)
+        assert await asyncio.wait_for(task, 2.0) == [5, 6, 7]
+        sock.close()
+        lk.close()
+
+    asyncio.run(main())
+
+
+def test_serial_link_on_a_pseudo_terminal() -> None:
+    pytest.importorskip("serial")
+    import os
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+
+    async def main() -> None:
+        lk = await link.Link.open(f"{os.ttyname(slave)}:115200", 1, 191)
+        assert lk.endpoint.kind == "serial"
+        frame = heartbeat_frame(1, 1)
+        os.write(master, frame[:5])  # a message split across reads of the byte stream
+        await asyncio.sleep(0.05)
+        os.write(master, frame[5:])
+        msg = await lk.wait_for(lambda m: m.get_type() == "HEARTBEAT", 2.0)
+        assert msg.get_srcComponent() == 1 and lk.stats.drops == 0
+        lk.send(link.heartbeat_onboard())
+        loop = asyncio.get_running_loop()
+        data = await asyncio.wait_for(loop.run_in_executor(None, os.read, master, 100), 2.0)
+        assert stock.MAVLink(None).parse_buffer(data)[0].get_srcComponent() == 191
+        lk.close()
+
+    try:
+        asyncio.run(main())
+    finally:
+        os.close(master)
+        os.close(slave)

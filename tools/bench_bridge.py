@@ -34,11 +34,16 @@ class Harness:
         self.mission = mission
         self.bridge = Bridge(mission, "udpin:127.0.0.1:0", None, lockstep=True)
         self.out: list[bytes] = []
-        self.bridge._outgoing = self.out.append  # type: ignore[attr-defined]  (no socket: capture the datagrams)
+        self.datagrams = 0
+        self.bridge._outgoing = self.capture  # type: ignore[attr-defined]  (no socket: capture the datagrams)
         self.peer = link.Codec(1, 191)
         self.hover = (mission.vehicle.mass_kg + mission.load.mass_kg) * 9.81 * np.array([0.0, 0.0, 1.0]) \
             - np.array(mission.wind.vehicle_force_n) - np.array(mission.wind.load_force_n)
         self.bridge_s = 0.0
+
+    def capture(self, data: bytes) -> None:
+        self.out.append(data)
+        self.datagrams += 1
 
     def answer(self) -> bytes | None:
         """The peer: decode the step's datagrams, answer the latest vehicle stamp with a setpoint."""
@@ -108,7 +113,7 @@ def main() -> None:
     print(f"  bridge stepping loop: {harness.bridge_s:.2f} s, {1e6 * harness.bridge_s / steps:.0f} us/step, "
           f"real-time factor {sim_s / harness.bridge_s:.1f}x (target >= 20x)")
     print(f"  with the in-process peer: {wall:.2f} s, real-time factor {sim_s / wall:.1f}x")
-    print(f"  datagrams out {harness.bridge.stats.tx_datagrams}, messages in {harness.bridge.stats.rx}, "
+    print(f"  datagrams out {harness.datagrams}, messages in {harness.bridge.stats.rx}, "
           f"drops {harness.bridge.stats.drops}")
 
     harness = Harness(mission)
