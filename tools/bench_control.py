@@ -4,7 +4,7 @@ One evaluation = u_cl of (82) and xi_dot at one (z, xi, jet), with the parameter
 paths side by side: the law compiled to C or interpreted by CasADi, each called through CasADi's
 preallocated buffers or with numpy arrays. Then the wall time of the 60 s baseline simulation.
 
-Usage: python tools/bench_control.py [--calls N] [--mission PATH] [--no-sim]
+Usage: python tools/bench_control.py [--calls N] [--mission PATH] [--set KEY=VALUE ...] [--no-sim]
 """
 
 from __future__ import annotations
@@ -40,9 +40,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=20000)
     parser.add_argument("--mission", default="missions/paper/baseline.toml")
+    parser.add_argument("--set", action="append", default=[], help="mission override, e.g. controller.gain_set=fast")
     parser.add_argument("--no-sim", action="store_true")
     args = parser.parse_args()
-    m = mission.load(args.mission)
+    m = mission.load(args.mission, args.set)
     gains = Gains.from_mission(m)
     traj = trajectory.from_mission(m.trajectory)
     rng = np.random.default_rng(0)
