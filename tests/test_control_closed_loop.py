@@ -139,3 +139,24 @@ def test_fast_gain_set_tracks_to_millimetres(rate_hz: float | None) -> None:
     assert rms_last(r) < 0.005 and r.error_m[-1] < 0.005
     assert r.tension_n.min() > 0.0
     assert_in_balls(r, m.controller)
+
+
+def test_more_excitation_identifies_d_sooner() -> None:
+    """Fig. 7i: the faster the figure-eight (period 12 -> 8 -> 6 s), the smaller ||d_T - d|| at 60 s."""
+    errors = []
+    for period in (12, 8, 6):
+        r = closed_loop.simulate(mission.load(f"missions/paper/excitation_{period}s.toml"), duration_s=60.0)
+        errors.append(float(np.linalg.norm(r.xi[-1, 0:3] - r.d_true)))
+    assert errors[0] > errors[1] > errors[2]
+
+
+def test_larger_v_bar_saturates_the_estimates_sooner() -> None:
+    """Fig. 7j, large initial offset: with V_bar_1 = V_bar_2 = 200 the estimate d_T reaches 95 % of its ball
+    before it does with 20, and with 2 it does not within the first 10 s (log' keeps it still far away)."""
+    first = {}
+    for v_bar in (2, 20, 200):
+        m = mission.load(f"missions/paper/large_offset_vbar_{v_bar}.toml")
+        r = closed_loop.simulate(m, duration_s=10.0)
+        hit = np.linalg.norm(r.xi[:, 0:3], axis=1) >= 0.95 * m.controller.d_hat_bound
+        first[v_bar] = float(r.t_s[np.argmax(hit)]) if hit.any() else np.inf
+    assert first[200] < first[20] < 10.0 and first[2] == np.inf
