@@ -20,6 +20,9 @@ Failsafes (exit 3, the law stopped, HOLD commanded, the log and metrics written)
   clock is not the flight's, for max(telemetry_timeout_s, autopilot.lockstep_timeout_s));
 - the state or an estimate outside the controller's domain;
 - the autopilot leaving OFFBOARD, or disarming, by itself.
+A telemetry gap (the ``telemetry_gaps`` metric) is two consecutive state samples whose stamps lie more than
+``link.telemetry_timeout_s`` apart: a hole in the autopilot's own record of the flight, which the log shows
+and `review` recomputes; staleness on the wall clock is the failsafe above.
 A predicted cable tension (5) below ``link.tension_warn_n``, with the winds the estimates imply, is a
 warning in the log and on the terminal, not a failsafe.
 """
@@ -50,8 +53,6 @@ from offboard.review import FAILSAFE_PREFIX
 from offboard.simulation import desired_path
 from offboard.trajectory import from_mission as trajectory_from_mission
 
-HEARTBEAT_TIMEOUT_S = 10.0
-STATE_TIMEOUT_S = 5.0
 PRESTREAM_S = 0.5
 LAND_TIMEOUT_S = 120.0
 STATE_MESSAGES = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
@@ -263,7 +264,6 @@ class Flight:
         while not self.finished.done():
             await asyncio.sleep(min(0.02, self.stale_after_s / 4))
             if self.t0_ms is not None and time.monotonic() - self.tm.last_fresh_wall_s > self.stale_after_s:
-                self.gaps += 1
                 self.abort(f"no fresh vehicle or load state for {self.stale_after_s:g} s")
 
     # ---- the sequence ------------------------------------------------------------------------------------------
@@ -280,10 +280,10 @@ class Flight:
     async def run(self) -> None:
         """Fly the whole sequence; raises FlightError for a step that failed."""
         m = self.m
-        await self._wait(lambda: self.tm.mode is not None, HEARTBEAT_TIMEOUT_S,
+        await self._wait(lambda: self.tm.mode is not None, m.link.connect_timeout_s,
                          f"no HEARTBEAT from system {m.link.target_system} component {m.link.target_component}")
         await self._request_rates()
-        await self._wait(lambda: self.tm.vehicle is not None and self.tm.load is not None, STATE_TIMEOUT_S,
+        await self._wait(lambda: self.tm.vehicle is not None and self.tm.load is not None, m.link.connect_timeout_s,
                          f"no vehicle and load state (load: system {m.link.load_system} component "
                          f"{m.link.load_component})")
         await asyncio.sleep(PRESTREAM_S)  # the setpoint stream (>= 2 Hz) must flow before arming and OFFBOARD
@@ -328,6 +328,12 @@ class Flight:
             await self._wait(lambda: not self.tm.armed, LAND_TIMEOUT_S, "the vehicle did not land and disarm")
             return
         await self.command("disarm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, link.FORCE_DISARM_MAGIC)
+
+    def send_hold(self) -> None:
+        """HOLD, once and without waiting for the acknowledgement (on the way out)."""
+        self.link.send(mavlink.MAVLink_command_long_message(
+            self.m.link.target_system, self.m.link.target_component, mavlink.MAV_CMD_DO_SET_MODE, 0,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LOITER, 0, 0, 0, 0))
 
     async def _request_rates(self) -> None:
         m = self.m
@@ -388,6 +394,10 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
             await flight.run()
             failsafe = flight.failsafe
             exit_code = 3 if failsafe else 0
+        except asyncio.CancelledError:  # Ctrl-C: the log is closed below; ask the vehicle to hold
+            log.event(flight._now_t(), "error", "interrupted: HOLD sent")
+            flight.send_hold()
+            raise
         except FlightError as exc:
             failsafe, exit_code = exc.reason, exc.exit_code
             log.event(flight._now_t(), "error", exc.reason)

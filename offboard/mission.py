@@ -193,6 +193,7 @@ class Link:
     rate_hz: float = key(250.0, positive, "control loop rate")
     telemetry_timeout_s: float = key(0.1, positive, "no fresh state for this long: hold")
     tension_warn_n: float = key(0.5, non_negative, "warn when the predicted cable tension (5) falls below this")
+    connect_timeout_s: float = key(10.0, positive, "wait this long for the autopilot's HEARTBEAT and state")
 
 
 @dataclass(frozen=True)
