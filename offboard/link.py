@@ -113,12 +113,43 @@ def _extension_bytes(msg: mavlink.MAVLink_message, offset: int, size: int) -> by
     return (payload[offset:offset + size]).ljust(size, b"\x00")
 
 
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
 class Codec(mavlink.MAVLink):
-    """pymavlink's v20 codec, decoding SET_ATTITUDE_TARGET with its ``thrust_body`` extension."""
+    """pymavlink's v20 codec, decoding SET_ATTITUDE_TARGET with its ``thrust_body`` extension.
+
+    :meth:`frame` packs a message and advances the sequence number (pymavlink's ``pack`` alone does not);
+    :meth:`fast_frame` builds the same bytes from the payload values, without a message object.
+    """
 
     def __init__(self, system_id: int, component_id: int) -> None:
         super().__init__(None, srcSystem=system_id, srcComponent=component_id)
         self.robust_parsing = True
+
+    def frame(self, msg: mavlink.MAVLink_message) -> bytes:
+        """The frame of msg from this codec's (system, component), with the next sequence number."""
+        data = msg.pack(self)
+        self.seq = (self.seq + 1) % 256
+        return data
+
+    def fast_frame(self, msg_type: type, *values: float) -> bytes:
+        """An unsigned MAVLink 2 frame of msg_type from its payload values in wire order, arrays flattened.
+
+        Byte for byte what ``frame(msg_type(...))`` gives (trailing zeros of the payload stripped, CRC_EXTRA
+        appended to the checksum), for the bridge's telemetry, which is packed several times a step.
+        """
+        if self.signing.sign_outgoing:
+            raise LinkError("fast_frame does not sign; use frame()")
+        payload = msg_type.unpacker.pack(*values).rstrip(b"\x00") or b"\x00"
+        msg_id = msg_type.id
+        header = _HEADER_V2.pack(253, len(payload), 0, 0, self.seq, self.srcSystem, self.srcComponent,
+                                 msg_id & 0xFFFF, msg_id >> 16)
+        self.seq = (self.seq + 1) % 256
+        crc = mavlink.x25crc(header[1:] + payload)
+        crc.accumulate(bytes((msg_type.crc_extra,)))
+        return header + payload + _CRC.pack(crc.crc)
 
     def decode(self, msgbuf: bytearray) -> mavlink.MAVLink_message:
         msg = super().decode(msgbuf)
@@ -558,7 +589,7 @@ class Link:
         """Pack and send one message (udpin: to the peer learned from its first packet; before it, dropped)."""
         if self._closed:
             raise LinkError("the link is closed")
-        data = msg.pack(self.codec)
+        data = self.codec.frame(msg)
         if self._serial is not None:
             self._serial.outgoing.put(data)
         elif self._transport is not None and self.peer is not None:

@@ -76,7 +76,10 @@ VEHICLE_STREAMS = {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG
 LOAD_STREAMS = {MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_WINCH_STATUS: "tel"}
 STATE_MESSAGES = frozenset((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
                             MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, MAV.MAVLINK_MSG_ID_WINCH_STATUS))
-NAN21 = [math.nan] + [0.0] * 20
+NAN21 = [math.nan] + [0.0] * 20   # covariance unknown
+ODOMETRY = MAV.MAVLink_odometry_message
+# frame_id LOCAL_NED, child_frame_id BODY_FRD, reset_counter, estimator_type, quality (in wire order)
+ODOMETRY_TAIL = (MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
 
 
 def _initial_state(mission: Mission) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -231,7 +234,7 @@ class Autopilot:
 
     # ---- output helpers --------------------------------------------------------------------------------------
     def _send(self, msg: MAV.MAVLink_message, load: bool = False) -> None:
-        self._out.append(msg.pack(self.load_codec if load else self.vehicle_codec))
+        self._out.append((self.load_codec if load else self.vehicle_codec).frame(msg))
 
     def drain(self) -> list[bytes]:
         out, self._out = self._out, []
@@ -365,7 +368,7 @@ class Autopilot:
             self._ack(msg, MAV.MAV_RESULT_UNSUPPORTED, to_load)
             return
         self._ack(msg, MAV.MAV_RESULT_ACCEPTED, to_load)
-        self._send(build(), to_load)
+        self._out.append(build())
 
     # ---- setpoints -------------------------------------------------------------------------------------------
     def streaming(self) -> bool:
@@ -511,24 +514,28 @@ class Autopilot:
             builders = self._builders[kind]
             for msg_id, period in self._periods[kind].items():
                 if period > 0 and k % period == 0:
-                    self._send(builders[msg_id](), load)
+                    self._out.append(builders[msg_id]())
                     sent_state = sent_state or msg_id in STATE_MESSAGES
         if sent_state:
             self.telemetry_stamp_ms = self.boot_ms
         self._noisy = None
 
-    def _make_builders(self) -> dict[str, dict[int, Callable[[], MAV.MAVLink_message]]]:
+    def _make_builders(self) -> dict[str, dict[int, Callable[[], bytes]]]:
+        """Per component, message id -> the frame of that message now (telemetry on the fast path)."""
+        def vehicle(build: Callable[[], MAV.MAVLink_message]) -> Callable[[], bytes]:
+            return lambda: self.vehicle_codec.frame(build())
+
         return {"load": {MAV.MAVLINK_MSG_ID_ODOMETRY: self._load_odometry, MAV.MAVLINK_MSG_ID_WINCH_STATUS: self._winch,
-                         MAV.MAVLINK_MSG_ID_HEARTBEAT: self._load_heartbeat},
+                         MAV.MAVLINK_MSG_ID_HEARTBEAT: lambda: self.load_codec.frame(self._load_heartbeat())},
                 "vehicle": {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
                             MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude,
                             MAV.MAVLINK_MSG_ID_ODOMETRY: self._vehicle_odometry,
-                            MAV.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
-                            MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
-                            MAV.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
-                            MAV.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
-                            MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
-                            MAV.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat}}
+                            MAV.MAVLINK_MSG_ID_SYS_STATUS: vehicle(self._sys_status),
+                            MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: vehicle(self._extended_sys_state),
+                            MAV.MAVLINK_MSG_ID_SYSTEM_TIME: vehicle(self._system_time),
+                            MAV.MAVLINK_MSG_ID_HOME_POSITION: vehicle(self._home_position),
+                            MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: vehicle(self._autopilot_version),
+                            MAV.MAVLINK_MSG_ID_HEARTBEAT: vehicle(self._heartbeat)}}
 
     def _load_heartbeat(self) -> MAV.MAVLink_message:
         return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
@@ -556,37 +563,39 @@ class Autopilot:
         return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_QUADROTOR, MAV.MAV_AUTOPILOT_PX4, base,
                                              (main << 16) | (sub << 24), status, 3)
 
-    def _local_position(self) -> MAV.MAVLink_message:
+    def _local_position(self) -> bytes:
         P, V, _, _ = self.measured()
-        return MAV.MAVLink_local_position_ned_message(self.boot_ms, *map(float, P), *map(float, V))
+        return self.vehicle_codec.fast_frame(MAV.MAVLink_local_position_ned_message, self.boot_ms, *P.tolist(),
+                                             *V.tolist())
 
-    def _attitude(self) -> MAV.MAVLink_message:
-        return MAV.MAVLink_attitude_quaternion_message(self.boot_ms, *map(float, self.q), 0.0, 0.0, 0.0)
+    def _attitude(self) -> bytes:
+        return self.vehicle_codec.fast_frame(MAV.MAVLink_attitude_quaternion_message, self.boot_ms,
+                                             *self.q.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
-    def _vehicle_odometry(self) -> MAV.MAVLink_message:
+    def _vehicle_odometry(self) -> bytes:
+        """ODOMETRY of the vehicle: LOCAL_NED pose, velocity in BODY_FRD (the child frame)."""
         P, V, _, _ = self.measured()
         if self._rotation is None:
             self._rotation = frames.quaternion_to_matrix(self.q)
         v_body = self._rotation.T @ V
-        return MAV.MAVLink_odometry_message(self.boot_us, MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD,
-                                            *map(float, P), [float(x) for x in self.q], *map(float, v_body),
-                                            0.0, 0.0, 0.0, NAN21, NAN21, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+        return self.vehicle_codec.fast_frame(ODOMETRY, self.boot_us, *P.tolist(), *self.q.tolist(),
+                                             *v_body.tolist(), 0.0, 0.0, 0.0, *NAN21, *NAN21, *ODOMETRY_TAIL)
 
-    def _load_odometry(self) -> MAV.MAVLink_message:
+    def _load_odometry(self) -> bytes:
         """The load as a point mass: identity attitude, so its body-frame velocity is its NED velocity."""
         _, _, p, v = self.measured()
-        return MAV.MAVLink_odometry_message(self.boot_us, MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD,
-                                            *map(float, p), [1.0, 0.0, 0.0, 0.0], *map(float, v), 0.0, 0.0, 0.0,
-                                            NAN21, NAN21, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+        return self.load_codec.fast_frame(ODOMETRY, self.boot_us, *p.tolist(), 1.0, 0.0, 0.0, 0.0, *v.tolist(),
+                                          0.0, 0.0, 0.0, *NAN21, *NAN21, *ODOMETRY_TAIL)
 
-    def _winch(self) -> MAV.MAVLink_message:
+    def _winch(self) -> bytes:
         """The true cable: distance |P - p|, its rate, and the tension (kg of force, the message's unit)."""
         y = self.plant.z
         rel, rel_v = y[3:6] - y[0:3], y[9:12] - y[6:9]
         distance = math.sqrt(float(rel @ rel))
         speed = float(rel @ rel_v) / max(distance, 1e-9)
-        return MAV.MAVLink_winch_status_message(self.boot_us, distance, speed, self.plant.tension_n / G,
-                                                math.nan, math.nan, 0, MAV.MAV_WINCH_STATUS_HEALTHY)
+        return self.load_codec.fast_frame(MAV.MAVLink_winch_status_message, self.boot_us, distance, speed,
+                                          self.plant.tension_n / G, math.nan, math.nan,
+                                          MAV.MAV_WINCH_STATUS_HEALTHY, 0)
 
     def _sys_status(self) -> MAV.MAVLink_message:
         sensors = (MAV.MAV_SYS_STATUS_SENSOR_3D_GYRO | MAV.MAV_SYS_STATUS_SENSOR_3D_ACCEL

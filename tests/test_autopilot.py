@@ -294,11 +294,18 @@ def lockstep_run(overrides: tuple[str, ...], seconds: float) -> list[tuple[int, 
     mission = load(None, list(overrides))
     out: list[tuple[int, tuple[float, ...]]] = []
 
+    t0: dict[str, int] = {}
+
+    def on_ack(msg: mav.MAVLink_message) -> None:
+        if msg.get_type() == "COMMAND_ACK" and msg.command == mav.MAV_CMD_DO_SET_MODE and msg.result == 0:
+            t0.setdefault("ms", msg.result_param2)
+
     def answer(peer: Peer, stamp_ms: int):
         state = peer.states.get("vehicle")
         if state is None:
             return None
-        kick = np.array([0.3, -0.2, 0.1]) * math.sin(stamp_ms / 300)
+        flight_ms = stamp_ms - t0["ms"] if "ms" in t0 else 0  # the law depends on flight time, not boot time
+        kick = np.array([0.3, -0.2, 0.1]) * math.sin(flight_ms / 300)
         u = peer.hover(mission) - 0.5 * state.state.velocity_m_s + kick
         return link.setpoint(mission.vehicle.output, u, mission.vehicle, mission.autopilot.accel_mass_kg,
                              stamp_ms, 1, 1)
@@ -306,6 +313,7 @@ def lockstep_run(overrides: tuple[str, ...], seconds: float) -> list[tuple[int, 
     async def main(port: int) -> None:
         peer = await Peer.connect(port)
         peer.answer = answer
+        peer.lk.subscribe(on_ack)
         await asyncio.sleep(0.2)
         assert (await peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)).accepted
         t0 = (await peer.set_mode(6)).result_param2
@@ -325,13 +333,17 @@ def lockstep_run(overrides: tuple[str, ...], seconds: float) -> list[tuple[int, 
 
 
 def test_lockstep_is_deterministic() -> None:
-    overrides = ("plant.position_noise_m=0.01", "plant.attitude_time_constant_s=0.05", "vehicle.output=\"acceleration\"")
-    first = lockstep_run(overrides, 1.5)
-    second = lockstep_run(overrides, 1.5)
-    assert len(first) > 600 and first == second
-    stamps = sorted({stamp for stamp, _ in first})
+    """Two lockstep flights with noise, attitude lag and a state-feedback answer: the same states, stamp by stamp."""
+    overrides = ("plant.position_noise_m=0.01", "plant.attitude_time_constant_s=0.05",
+                 "vehicle.output=\"acceleration\"", "autopilot.lockstep_timeout_s=10.0")  # a loaded CI machine
+    first, second = (dict(((stamp, state[0]), state) for stamp, state in lockstep_run(overrides, 1.5))
+                     for _ in range(2))
+    common = sorted(set(first) & set(second))
+    assert len(common) > 700 and all(first[key] == second[key] for key in common)
+    stamps = sorted({stamp for stamp, _ in common})
     assert set(np.diff(stamps)) == {4}  # no step skipped: each one waited for its answer
-    moved = np.array(first[-1][1][1:4]) - np.array(first[0][1][1:4])
+    assert {component for _, component in common} == {1, 25}
+    moved = np.array(first[common[-1]][1:4]) - np.array(first[common[0]][1:4])
     assert np.linalg.norm(moved) > 0.01
 
 

@@ -313,3 +313,25 @@ def test_serial_link_on_a_pseudo_terminal() -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fast_frames_equal_pymavlink_frames_and_sequence_advances(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    f = [float(v) for v in np.float32(rng.normal(0, 10, 60))]
+    cases = [
+        (stock.MAVLink_local_position_ned_message, (123, *f[:6]), (123, *f[:6])),
+        (stock.MAVLink_attitude_quaternion_message, (5, *f[:7], f[7:11]), (5, *f[:7], *f[7:11])),
+        (stock.MAVLink_odometry_message,
+         (7_000_000, 1, 12, *f[:3], f[3:7], *f[7:13], f[13:34], [0.0] * 21, 0, 1, 100),
+         (7_000_000, *f[:3], *f[3:7], *f[7:13], *f[13:34], *[0.0] * 21, 1, 12, 0, 1, 100)),
+        (stock.MAVLink_winch_status_message, (9, f[0], f[1], f[2], 0.0, 0.0, 0, 1), (9, f[0], f[1], f[2], 0.0, 0.0, 1, 0)),
+    ]
+    for msg_type, fields, wire in cases:
+        slow, fast = link.Codec(3, 25), link.Codec(3, 25)
+        slow.seq = fast.seq = int(rng.integers(0, 256))
+        expected = slow.frame(msg_type(*fields))
+        assert fast.fast_frame(msg_type, *wire) == expected
+        assert fast.seq == slow.seq == (expected[4] + 1) % 256
+        back = stock.MAVLink(None).parse_buffer(expected)[0]
+        assert back.get_type() == msg_type.msgname

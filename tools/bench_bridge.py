@@ -126,10 +126,59 @@ def main() -> None:
             for _ in range(per_minute):
                 harness.cycle()
         gc.collect()
-        samples.append((rss_mb(), len(gc.get_objects())))
-        print(f"  t = {minute:2d} min: {samples[-1][0]:7.1f} MB, {samples[-1][1]} objects")
-    growth = samples[-1][0] - samples[1][0] if len(samples) > 2 else 0.0
-    print(f"  growth from minute 1 to the end: {growth:+.1f} MB, {samples[-1][1] - samples[1][1]:+d} objects")
+        objects = gc.get_objects()
+        solout = sum(1 for o in objects if type(o).__name__ == "method" and o.__name__ == "_solout")
+        samples.append((rss_mb(), len(objects), solout))
+        del objects
+        print(f"  t = {minute:2d} min: {samples[-1][0]:7.1f} MB, {samples[-1][1]} objects "
+              f"({solout} bound methods dopri5._solout)")
+    if len(samples) > 2:
+        growth = samples[-1][0] - samples[1][0]
+        print(f"  growth from minute 1 to the end: {growth:+.1f} MB, {samples[-1][1] - samples[1][1]:+d} objects, "
+              f"of which {samples[-1][2] - samples[1][2]:+d} dopri5._solout (scipy.integrate.ode keeps one per "
+              f"integrate() call)")
+    print(udp_figures(args.mission, min(args.seconds, 20.0)))
+
+
+def udp_figures(mission_path: str | None, seconds: float) -> str:
+    """Two processes over loopback UDP: the bridge (lockstep) and a peer answering each sample at once."""
+    import asyncio
+    import json
+    import subprocess
+    import sys
+
+    async def fly() -> str:
+        args = [sys.executable, "-m", "sim_bridge"] + ([mission_path] if mission_path else []) + [
+            "--listen", "udpin:127.0.0.1:0", "--lockstep", "--duration", str(seconds),
+            "--set", "autopilot.telemetry_hz=250.0"]
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
+        try:
+            port = int(json.loads(proc.stdout.readline())["local"].rsplit(":", 1)[1])  # type: ignore[union-attr]
+            mission = load(mission_path)
+            hover = (mission.vehicle.mass_kg + mission.load.mass_kg) * 9.81 * np.array([0.0, 0.0, 1.0]) \
+                - np.array(mission.wind.vehicle_force_n) - np.array(mission.wind.load_force_n)
+            lk = await link.Link.open(f"udpout:127.0.0.1:{port}", 1, 191)
+            lk.subscribe(lambda m: lk.send(link.setpoint(mission.vehicle.output, hover, mission.vehicle,
+                                                         mission.autopilot.accel_mass_kg, m.time_boot_ms, 1, 1))
+                         if m.get_type() == "LOCAL_POSITION_NED" else None)
+            lk.send(link.heartbeat_onboard())
+            await asyncio.sleep(0.3)
+            await lk.command_long(1, 1, MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            await lk.command_long(1, 1, MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+            wall = time.perf_counter()
+            loop = asyncio.get_running_loop()
+            summary = json.loads(await loop.run_in_executor(None, proc.stdout.readline))  # type: ignore[union-attr]
+            wall = time.perf_counter() - wall
+            lk.close()
+            return (f"two processes over loopback UDP, lockstep, a peer answering at once: "
+                    f"{summary['flight_time_s']:.1f} s simulated in {wall:.2f} s wall, "
+                    f"real-time factor {summary['flight_time_s'] / wall:.1f}x, "
+                    f"lockstep timeouts {summary['lockstep_timeouts']}")
+        finally:
+            proc.terminate()
+            proc.wait(10)
+
+    return asyncio.run(fly())
 
 
 if __name__ == "__main__":
