@@ -397,8 +397,9 @@ class Endpoint:
     port: int
 
     @classmethod
-    def parse(cls, url: str) -> "Endpoint":
-        """``udpin:HOST:PORT``, ``udpout:HOST:PORT`` (also with ``://``), or ``DEVICE[:BAUD]``."""
+    def parse(cls, url: str, default_host: str = "0.0.0.0") -> "Endpoint":
+        """``udpin:HOST:PORT``, ``udpout:HOST:PORT`` (also with ``://``; an empty HOST is default_host),
+        or ``DEVICE[:BAUD]``."""
         text = url.strip()
         for kind in ("udpin", "udpout"):
             for prefix in (f"{kind}://", f"{kind}:"):
@@ -406,7 +407,7 @@ class Endpoint:
                     host, sep, port = text[len(prefix):].rpartition(":")
                     if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
                         raise LinkError(f"bad {kind} URL {url!r}: expected {kind}:HOST:PORT")
-                    return cls(kind, host or "0.0.0.0", int(port))
+                    return cls(kind, host or default_host, int(port))
         if text.startswith("/dev/") or text.upper().startswith("COM"):
             device, sep, baud = text.rpartition(":")
             if sep and baud.isdigit():

@@ -127,7 +127,8 @@ class Bridge:
         if (listen is None) == (connect is None):
             raise BridgeError("give exactly one of listen (udpin:HOST:PORT) and connect (udpout:HOST:PORT)")
         try:
-            self.endpoint = Endpoint.parse(listen if listen is not None else connect)  # type: ignore[arg-type]
+            self.endpoint = Endpoint.parse(listen if listen is not None else connect,  # type: ignore[arg-type]
+                                           default_host="127.0.0.1")
         except LinkError as exc:
             raise BridgeError(str(exc)) from None
         wanted = "udpin" if listen is not None else "udpout"
@@ -156,7 +157,7 @@ class Bridge:
         try:
             if self.peer is None:
                 transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _Protocol(self), local_addr=(self.endpoint.host or "127.0.0.1", self.endpoint.port))
+                    lambda: _Protocol(self), local_addr=(self.endpoint.host, self.endpoint.port))
             else:
                 transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), remote_addr=self.peer)
         except OSError as exc:

@@ -78,9 +78,14 @@ class Peer:
     async def connect(cls, port: int) -> "Peer":
         peer = cls(await link.Link.open(f"udpout:127.0.0.1:{port}", 1, 191))
         peer.lk.subscribe(peer.on_message)
-        peer.lk.send(link.heartbeat_onboard())
-        await peer.lk.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 10.0)
-        return peer
+        for _ in range(50):  # a heartbeat until the bridge answers (a lossy link may drop the first)
+            peer.lk.send(link.heartbeat_onboard())
+            try:
+                await peer.lk.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 0.2)
+                return peer
+            except TimeoutError:
+                continue
+        raise TimeoutError("no telemetry from the bridge")
 
     def on_message(self, msg: mav.MAVLink_message) -> None:
         self.messages.append(msg)
@@ -416,3 +421,31 @@ def test_attitude_follows_its_setpoint_first_order_and_the_force_turns_with_it()
     force = ap.plant.applied_force_n
     expected = frames.ned_to_enu(link.thrust_body_to_force_ned(ap.q, thrust_body, mission.vehicle.max_thrust_n))
     assert np.allclose(force, expected, atol=1e-9)
+
+
+def test_faults_and_sensor_noise_over_udp() -> None:
+    """Before the flight the state is frozen, so what scatters in the reports is the sensor noise alone."""
+    sigma = 0.05
+
+    async def main(port: int) -> None:
+        peer = await Peer.connect(port)
+        await asyncio.sleep(1.5)
+        lpn = [m for m in peer.messages if m.get_type() == "LOCAL_POSITION_NED"]
+        stamps = [m.time_boot_ms for m in lpn]
+        span = (max(stamps) - min(stamps)) / 4 + 1
+        unique = len(set(stamps))
+        assert 0.55 < unique / span < 0.85  # 30 % of the datagrams lost
+        assert len(stamps) > 1.5 * unique  # and every survivor duplicated
+        xs = np.array([m.x for m in {m.time_boot_ms: m for m in lpn}.values()])
+        assert abs(np.std(xs) - sigma) < 0.2 * sigma
+        peer.lk.close()
+
+    with bridge_process("faults.loss_probability=0.3", "faults.duplicate_probability=1.0", "faults.seed=3",
+                        f"plant.position_noise_m={sigma}") as ready:
+        asyncio.run(main(ready["port"]))
+
+
+def test_bad_urls_exit_2_with_one_line() -> None:
+    result = subprocess.run([sys.executable, "-m", "sim_bridge", "--listen", "udpout:127.0.0.1:5"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1 and "udpin" in result.stderr
