@@ -1,18 +1,19 @@
-"""The offline closed loop of `slungload sim`: the rigid plant (4) with the mission's winds, closed by the
-controller u_cl of (82) with its estimator state xi (Theorem 7.20, (84)).
+"""The offline closed loop of `slungload sim`: the plant with the mission's winds, closed by the controller
+u_cl of (82) with its estimator state xi (Theorem 7.20, (84)).
 
 Two modes:
-- continuous (``rate_hz=None``): the paper's continuous-time law; (z, xi) in R^24 integrated by scipy's
-  solve_ivp (LSODA by default, given the exact Jacobian of the closed-loop field from CasADi's AD), sampled at
-  ``sim.sample_hz``;
+- continuous (``rate_hz=None``): the paper's continuous-time law on the paper's rigid plant (4); (z, xi) in
+  R^24 integrated by scipy's solve_ivp (LSODA by default, given the exact Jacobian of the closed-loop field from
+  CasADi's AD), sampled at ``sim.sample_hz``. Taut, (4) is exactly the bridge's physics; a tension <= 0 there
+  is where a real cable would go slack, and counts as slack;
 - sampled (``rate_hz`` given): as the app does, u = u_cl(t_k, z_k, xi_k) held over each period and xi
-  integrated over the period by one Euler step (Controller.step, as the app calls it); the plant over each
-  period by classical Runge-Kutta (``substeps`` steps per period, compiled) with the force held; samples at
-  the rate.
+  integrated over the period by one Euler step (Controller.step, as the app calls it); the plant stepped over
+  each period with the force and the winds held, as the SITL bridge steps it: the bridge's own slack-capable
+  :class:`sim_bridge.plant.Plant` (``plant.cable_model = "hybrid"``, the default), or classical Runge-Kutta
+  on (4) (``substeps`` steps per period, compiled; ``"rigid"``). Samples at the rate.
 
-Winds: "constant" (w = wind.load_force_n on the load, W = wind.vehicle_force_n on the vehicle) and the paper's
-"sinusoidal" winds of simulation (5): F(t) = |F| s(t) / |s(t)|, s(t) = direction + amplitude (cos(omega t),
-sin(omega t), 0), |F| the norm of the corresponding force key.
+Winds: the bridge's models (:mod:`sim_bridge.wind`): constant, the paper's sinusoidal winds of simulation
+(5), Dryden turbulence.
 
 The law is undefined outside its domain (an estimate out of its ball, ||P - p|| = 0, a non-finite value):
 the run then stops with :class:`ControllerDomainError`, which carries the samples so far.
@@ -20,6 +21,7 @@ the run then stops with :class:`ControllerDomainError`, which carries the sample
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -36,16 +38,14 @@ from offboard import preflight, trajectory
 from offboard.control import compiled, law
 from offboard.control.controller import Controller
 from offboard.model import disturbances, tension
+from sim_bridge import wind as wind_mod
+from sim_bridge.plant import Plant, PlantError, PlantParams
 
 Array = NDArray[np.float64]
 Progress = Callable[[float, float], None]
 # Relative slack on the estimates' balls before the run is declared out of the domain (the projection keeps
 # the closed balls invariant in continuous time; the sampled mode's Euler step may overshoot by O(dt^2)).
 BALL_TOLERANCE = 1e-6
-
-
-class ClosedLoopError(ValueError):
-    """A mission this closed loop cannot run (e.g. a wind model it does not implement)."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,8 @@ class ClosedLoopResult:
     w_n, W_n : (N, 3) the winds on the load and on the vehicle, N.
     d_true, D_true : (3,) the true disturbances (11) for constant winds, else None.
     wall_s : wall-clock seconds of the run.
+    slack : (N,) True where the bridge's plant had a slack cable (sampled mode on it), else None (slack is
+        then tension <= 0).
     rhs_evaluations : evaluations of the closed-loop field (continuous) or control periods (sampled).
     """
 
@@ -78,6 +80,7 @@ class ClosedLoopResult:
     D_true: Array | None  # noqa: N815
     wall_s: float
     rhs_evaluations: int
+    slack: NDArray[np.bool_] | None = None
 
     @property
     def error_m(self) -> Array:
@@ -91,29 +94,6 @@ class ControllerDomainError(RuntimeError):
     def __init__(self, reason: str, t_s: float, result: ClosedLoopResult) -> None:
         super().__init__(f"t = {t_s:.3f} s: {reason}")
         self.reason, self.t_s, self.result = reason, t_s, result
-
-
-class Winds:
-    """The mission's winds (w on the load, W on the vehicle) as functions of time, N."""
-
-    def __init__(self, cfg: mission_mod.Wind) -> None:
-        if cfg.model not in ("constant", "sinusoidal"):
-            raise ClosedLoopError(f"wind.model = {cfg.model!r}: the offline loop runs 'constant' and 'sinusoidal'")
-        self.constant = cfg.model == "constant"
-        self._w, self._W = np.asarray(cfg.load_force_n, dtype=float), np.asarray(cfg.vehicle_force_n, dtype=float)
-        s = cfg.sinusoidal
-        self._dirs = (np.asarray(s.load_direction, dtype=float), np.asarray(s.vehicle_direction, dtype=float))
-        self._amplitude, self._omega = s.amplitude, s.omega_rad_s
-
-    def __call__(self, t: float) -> tuple[Array, Array]:
-        if self.constant:
-            return self._w, self._W
-        turn = self._amplitude * np.array([math.cos(self._omega * t), math.sin(self._omega * t), 0.0])
-        out = []
-        for force, direction in zip((self._w, self._W), self._dirs):
-            s = direction + turn
-            out.append(np.linalg.norm(force) * s / np.linalg.norm(s))
-        return out[0], out[1]
 
 
 def plant_field(z: ca.SX, u: ca.SX, w: ca.SX, W: ca.SX, plant: ca.SX) -> ca.SX:
@@ -164,7 +144,9 @@ class _Run:
 
     def __init__(self, m: mission_mod.Mission, ctrl: Controller | None, xi0: Array) -> None:
         self.traj = trajectory.from_mission(m.trajectory)
-        self.winds = Winds(m.wind)
+        self.wind = wind_mod.from_mission(m)
+        self.constant_wind = m.wind.model == "constant"
+        self.mission = m
         self.plant = preflight.plant_params(m)
         self.ctrl = ctrl or Controller.from_mission(m)
         self.z0 = preflight.initial_state(m, self.traj)
@@ -176,12 +158,12 @@ class _Run:
         us, tens, ws, Ws = np.zeros((n, 3)), np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3))
         jets = self.traj.jet(t, 4) if n else np.zeros((5, 0, 3))
         for k in range(n):
-            ws[k], Ws[k] = self.winds(float(t[k]))
+            ws[k], Ws[k] = self.wind.forces(float(t[k]))
             us[k] = u[k] if u is not None else self.ctrl.evaluate_into(z[k], xi[k], jets[:, k])[0]
             tens[k] = float(tension(self.plant, z[k], us[k], ws[k], Ws[k]))
         d_true = D_true = None
-        if self.winds.constant:
-            d_true, D_true = disturbances(self.plant, ws[0] if n else self.winds(0.0)[0], self.winds(0.0)[1])
+        if self.constant_wind:
+            d_true, D_true = disturbances(self.plant, *self.wind.forces(0.0))
         return ClosedLoopResult(t_s=t, z=z, xi=xi, u=us, tension_n=tens, desired_m=jets[0].reshape(n, 3),
                                 w_n=ws, W_n=Ws, d_true=d_true, D_true=D_true, wall_s=wall, rhs_evaluations=count)
 
@@ -233,7 +215,7 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
     count, next_report = 0, progress_every_s
 
     def load(f: compiled.BufferedFunction, t: float, y: Array) -> None:
-        w, W = run.winds(t)
+        w, W = run.wind.forces(t)
         f(y, run.traj.jet(t, 4).ravel(), w, W)
 
     def rhs(t: float, y: Array) -> Array:
@@ -324,12 +306,8 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
     jets = run.traj.jet(t, 4)
     zs, xis, us = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 3))
     z, xi = run.z0.copy(), run.xi0.copy()
-    base = plant_step_function(substeps)
-    step = compiled.BufferedFunction(compiled.compile_function(base)[0] if run.ctrl.compiled else base)
-    step.inputs[4][:] = [run.plant.M, run.plant.m, run.plant.l, run.plant.g]
-    step.inputs[5][:] = period
-    stage_offsets = np.arange(2 * substeps + 1) * period / (2 * substeps)
-    winds_w, winds_W = np.zeros((2 * substeps + 1, 3)), np.zeros((2 * substeps + 1, 3))
+    hybrid = _BridgePlant(run, period) if run.mission.plant.cable_model == "hybrid" else None
+    advance = hybrid or _rigid_plant_step(run, period, substeps)
     next_report = progress_every_s
     for k in range(n):
         reason = domain_reason(run.ctrl, np.concatenate([z, xi]))
@@ -339,11 +317,57 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
         u, xi_next = run.ctrl.step(z, xi, jets[:, k], period)
         zs[k], xis[k], us[k] = z, xi, u
         if k + 1 < n:
-            for j, offset in enumerate(stage_offsets):
-                winds_w[j], winds_W[j] = run.winds(float(t[k]) + offset)
-            z = step(z, u, winds_w.ravel(), winds_W.ravel())[0].copy()   # (3, stages) column-major
+            try:
+                z = advance(float(t[k]), z, u)
+            except PlantError as exc:
+                raise ControllerDomainError(f"the state diverged: {exc}", float(t[k + 1]),
+                                            _finish(run, [t[:k + 1]], [np.hstack([zs[:k + 1], xis[:k + 1]])],
+                                                    start, k + 1, [us[:k + 1]])) from None
             xi = xi_next
         if progress is not None and t[k] >= next_report - 1e-9:
             progress(float(t[k]), float(np.linalg.norm(zs[k, 0:3] - jets[0, k])))
             next_report += progress_every_s
-    return _finish(run, [t], [np.hstack([zs, xis])], start, n, [us])
+    result = _finish(run, [t], [np.hstack([zs, xis])], start, n, [us])
+    return result if hybrid is None else hybrid.truth(result)
+
+
+class _BridgePlant:
+    """The SITL bridge's plant, stepped as the bridge steps it (force and winds held over the period); it keeps
+    the true tension and slack state of every sample (the first: taut at the initial state)."""
+
+    def __init__(self, run: _Run, period: float) -> None:
+        self.run, self.period = run, period
+        self.plant = Plant(PlantParams.from_mission(run.mission))
+        z0 = run.z0
+        self.plant.reset(z0[0:3], z0[3:6], z0[6:9], z0[9:12])
+        self.slack: list[bool] = [False]
+        self.tension_n: list[float] = [math.nan]
+
+    def __call__(self, t: float, z: Array, u: Array) -> Array:
+        self.plant.step(self.period, u, *self.run.wind.forces(t))
+        self.slack.append(bool(self.plant.slack))
+        self.tension_n.append(float(self.plant.tension_n))
+        return self.plant.z.copy()
+
+    def truth(self, result: ClosedLoopResult) -> ClosedLoopResult:
+        """The result with the plant's slack flags, and zero tension where the cable was slack (elsewhere (5)
+        at the sample, which the taut plant satisfies)."""
+        slack = np.array(self.slack[:len(result.t_s)], dtype=bool)
+        return dataclasses.replace(result, slack=slack, tension_n=np.where(slack, 0.0, result.tension_n))
+
+
+def _rigid_plant_step(run: _Run, period: float, substeps: int) -> Callable[[float, Array, Array], Array]:
+    """Classical Runge-Kutta on (4) over one period (compiled), the winds at the stage times."""
+    base = plant_step_function(substeps)
+    step = compiled.BufferedFunction(compiled.compile_function(base)[0] if run.ctrl.compiled else base)
+    step.inputs[4][:] = [run.plant.M, run.plant.m, run.plant.l, run.plant.g]
+    step.inputs[5][:] = period
+    stage_offsets = np.arange(2 * substeps + 1) * period / (2 * substeps)
+    winds_w, winds_W = np.zeros((2 * substeps + 1, 3)), np.zeros((2 * substeps + 1, 3))
+
+    def advance(t: float, z: Array, u: Array) -> Array:
+        for j, offset in enumerate(stage_offsets):
+            winds_w[j], winds_W[j] = run.wind.forces(t + offset)
+        return step(z, u, winds_w.ravel(), winds_W.ravel())[0].copy()   # (3, stages) column-major
+
+    return advance

@@ -39,20 +39,26 @@ def desired_path(m: mission_mod.Mission, points: int = 400) -> np.ndarray:
 
 def _samples(result: closed_loop.ClosedLoopResult) -> FlightSamples:
     return FlightSamples(t_s=result.t_s, load_position_m=result.z[:, 0:3], desired_position_m=result.desired_m,
-                         estimates_final=result.xi[-1], tension_n=result.tension_n, d_true=result.d_true,
-                         D_true=result.D_true)
+                         estimates_final=result.xi[-1], tension_n=result.tension_n, slack=_slack(result),
+                         d_true=result.d_true, D_true=result.D_true)
+
+
+def _slack(result: closed_loop.ClosedLoopResult) -> np.ndarray:
+    """Per sample: the plant's slack flag where it has one, else tension <= 0 (the rigid model's)."""
+    return result.slack if result.slack is not None else result.tension_n <= 0
 
 
 def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoopResult, failsafe: str | None,
                rate_hz: float | None) -> dict[str, Any]:
     jets = trajectory_from_mission(m.trajectory).jet(result.t_s, 4)
+    slack = _slack(result)
     with FlightLog.open(path, m.table, output=m.vehicle.output, desired_path_m=desired_path(m)) as log:
         mode = f"sampled at {rate_hz:g} Hz" if rate_hz else "continuous-time law"
         log.event(0.0, "info", f"sim {m.name}: offline closed loop, {mode}")
         for k, t in enumerate(result.t_s):
             log.record(LogSample(t=float(t), z=result.z[k], p_star=jets[:, k], u_enu=result.u[k], xi=result.xi[k],
                                  d_true=result.d_true, D_true=result.D_true,
-                                 tension_true=float(result.tension_n[k]), slack_true=bool(result.tension_n[k] <= 0),
+                                 tension_true=float(result.tension_n[k]), slack_true=bool(slack[k]),
                                  wall_s=result.wall_s * (k + 1) / len(result.t_s)))
         if failsafe:
             log.event(float(result.t_s[-1]), "error", f"aborted: {failsafe}")
@@ -75,7 +81,7 @@ def run(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: flo
     finally:
         display.done()
     if len(result.t_s) and failsafe is None:
-        slack_s = float(np.sum(np.diff(result.t_s)[result.tension_n[:-1] <= 0]))
+        slack_s = float(np.sum(np.diff(result.t_s)[_slack(result)[:-1]]))
         if slack_s > m.sim.max_slack_s:
             failsafe = f"cable slack for {slack_s:.3f} s, beyond sim.max_slack_s = {m.sim.max_slack_s:g} s"
     path = None if log_path is None else Path(log_path)
