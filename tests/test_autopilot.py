@@ -200,7 +200,9 @@ def test_failsafe_when_setpoints_stop(action: str) -> None:
         peer.answer = hover_answer(mission)
         await asyncio.sleep(0.2)
         assert (await peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)).accepted
-        t0 = (await peer.set_mode(6)).result_param2
+        offboard = await peer.set_mode(6)
+        assert offboard.accepted
+        t0 = offboard.result_param2
         await peer.lk.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms >= t0 + 1000, 20)
         peer.answer = None
         last_answered = peer.stamps[-1]
@@ -321,7 +323,9 @@ def lockstep_run(overrides: tuple[str, ...], seconds: float) -> list[tuple[int, 
         peer.lk.subscribe(on_ack)
         await asyncio.sleep(0.2)
         assert (await peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)).accepted
-        t0 = (await peer.set_mode(6)).result_param2
+        offboard = await peer.set_mode(6)
+        assert offboard.accepted
+        t0 = offboard.result_param2
 
         def record(msg: mav.MAVLink_message) -> None:
             if msg.get_type() == "ODOMETRY" and msg.time_usec // 1000 >= t0:
@@ -449,3 +453,39 @@ def test_bad_urls_exit_2_with_one_line() -> None:
     result = subprocess.run([sys.executable, "-m", "sim_bridge", "--listen", "udpout:127.0.0.1:5"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and result.stderr.count("\n") == 1 and "udpin" in result.stderr
+
+
+@pytest.mark.parametrize("output", ["thrust_body", "acceleration"])
+def test_hover_setpoint_holds_the_equilibrium_end_to_end(output: str) -> None:
+    """The app's addressing (it listens, the bridge connects): (7b)'s hover force keeps the system at rest.
+
+    Wind on the vehicle only, at rest on the hover point with the cable vertical (an equilibrium), heading
+    30 deg: u_* = (M+m) g e3 - W (horizontal parts too) goes out as thrust_body in FRD or as an acceleration,
+    the autopilot turns it back into a force, and in lockstep the reported state stays put for 2 s of flight
+    with the cable's tension m g. A wrong axis, sign or heading anywhere on the way would move it.
+    """
+    overrides = ("trajectory.kind=\"hover\"", "wind.vehicle_force_n=[0.7,-0.4,0.2]", "wind.load_force_n=[0,0,0]",
+                 "vehicle.yaw_deg=30.0", f"vehicle.output=\"{output}\"")
+    mission = load(None, list(overrides))
+
+    async def main() -> None:
+        lk = await link.Link.open("udpin:127.0.0.1:0", 1, 191)
+        peer = Peer(lk)
+        lk.subscribe(peer.on_message)
+        peer.answer = hover_answer(mission)
+        with contextlib.closing(lk), bridge_process(*overrides, lockstep=True, connect_port=lk.local[1]):
+            await lk.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 20)
+            start = {body: peer.states[body].state.position_m for body in ("vehicle", "load")}
+            assert (await peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)).accepted
+            await asyncio.sleep(0.2)  # the setpoint stream is under way
+            ack = await peer.set_mode(6)
+            assert ack.accepted
+            t0 = ack.result_param2
+            await lk.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms >= t0 + 2000, 30)
+            for body in ("vehicle", "load"):
+                assert np.allclose(peer.states[body].state.position_m, start[body], atol=1e-5)
+                assert np.allclose(peer.states[body].state.velocity_m_s, 0.0, atol=1e-5)
+            assert peer.cable is not None and math.isclose(peer.cable.tension_n, mission.load.mass_kg * 9.81,
+                                                           rel_tol=1e-5)
+
+    asyncio.run(main())
