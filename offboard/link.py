@@ -418,13 +418,15 @@ class Endpoint:
 
 @dataclass
 class LinkStats:
-    """Counters: messages received and sent, datagrams/bytes received, messages dropped as unparsable."""
+    """Counters: messages received and sent, datagrams received, frames dropped as unparsable, messages lost
+    by a lagging ``messages()`` reader, subscriber exceptions (each also goes to the loop's exception handler)."""
 
     rx: int = 0
     tx: int = 0
     datagrams: int = 0
     drops: int = 0
     queue_overflows: int = 0
+    callback_errors: int = 0
 
 
 Callback = Callable[[mavlink.MAVLink_message], None]
@@ -543,7 +545,12 @@ class Link:
                 continue
             self.stats.rx += 1
             for callback in list(self._callbacks):
-                callback(msg)
+                try:
+                    callback(msg)
+                except Exception as exc:  # one subscriber's bug must not starve the others of telemetry
+                    self.stats.callback_errors += 1
+                    asyncio.get_running_loop().call_exception_handler(
+                        {"message": f"subscriber {callback!r} failed on {msg.get_type()}", "exception": exc})
         if self.endpoint.kind != "serial" and self.codec.buf_len() > 0:
             self.stats.drops += 1  # a truncated frame at the end of a datagram
             self.codec.buf, self.codec.buf_index = bytearray(), 0

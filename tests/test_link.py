@@ -335,3 +335,26 @@ def test_fast_frames_equal_pymavlink_frames_and_sequence_advances(seed: int) -> 
         assert fast.seq == slow.seq == (expected[4] + 1) % 256
         back = stock.MAVLink(None).parse_buffer(expected)[0]
         assert back.get_type() == msg_type.msgname
+
+
+def test_a_failing_subscriber_does_not_starve_the_others() -> None:
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        reported: list[dict] = []
+        loop.set_exception_handler(lambda _loop, context: reported.append(context))
+        lk = await link.Link.open("udpin:127.0.0.1:0", 1, 191)
+        got: list[int] = []
+
+        def broken(msg) -> None:
+            raise ValueError("a bug in one subscriber")
+
+        lk.subscribe(broken)
+        lk.subscribe(lambda msg: got.append(msg.get_srcComponent()))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(heartbeat_frame(1, 1) + heartbeat_frame(1, 2), lk.local)
+            await lk.wait_for(lambda m: m.get_srcComponent() == 2, 2.0)
+        assert got == [1, 2] and lk.stats.callback_errors == 2
+        assert len(reported) == 2 and isinstance(reported[0]["exception"], ValueError)
+        lk.close()
+
+    asyncio.run(main())
