@@ -215,6 +215,7 @@ class Flight:
             tension_true=self.tm.tension_n if self.sitl else None,
             slack_true=(self.tm.tension_n <= 0) if self.sitl and self.tm.tension_n is not None else None,
             tension_predicted=predicted,
+            v6=None if self.d_true is None else self.ctrl.lyapunov(z, xi, jet, self.d_true, self.D_true),
             link=LinkHealth(rx=self.link.stats.rx, tx=self.link.stats.tx, setpoints_sent=self.setpoints_sent,
                             telemetry_gaps=self.gaps, drops=self.link.stats.drops,
                             telemetry_age_s=now - v.wall_s, loop_period_s=period, failsafe=None)))

@@ -15,6 +15,7 @@ import numpy as np
 
 from offboard import closed_loop, console
 from offboard import mission as mission_mod
+from offboard.control.controller import Controller
 from offboard.log import FlightLog, LogSample
 from offboard.metrics import FlightSamples, compute_metrics
 from offboard.trajectory import from_mission as trajectory_from_mission
@@ -52,6 +53,7 @@ def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoo
                rate_hz: float | None) -> dict[str, Any]:
     jets = trajectory_from_mission(m.trajectory).jet(result.t_s, 4)
     slack = _slack(result)
+    ctrl = Controller.from_mission(m) if result.d_true is not None else None
     with FlightLog.open(path, m.table, output=m.vehicle.output, desired_path_m=desired_path(m)) as log:
         mode = f"sampled at {rate_hz:g} Hz" if rate_hz else "continuous-time law"
         log.event(0.0, "info", f"sim {m.name}: offline closed loop, {mode}")
@@ -59,6 +61,8 @@ def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoo
             log.record(LogSample(t=float(t), z=result.z[k], p_star=jets[:, k], u_enu=result.u[k], xi=result.xi[k],
                                  d_true=result.d_true, D_true=result.D_true,
                                  tension_true=float(result.tension_n[k]), slack_true=bool(slack[k]),
+                                 v6=None if ctrl is None else ctrl.lyapunov(result.z[k], result.xi[k], jets[:, k],
+                                                                            result.d_true, result.D_true),
                                  wall_s=result.wall_s * (k + 1) / len(result.t_s)))
         if failsafe:
             log.event(float(result.t_s[-1]), "error", f"aborted: {failsafe}")

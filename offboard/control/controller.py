@@ -99,6 +99,7 @@ class Controller:
         self.function, self.compiled = compiled.compile_function(base) if compiled_law else (base, False)
         self._z, self._xi, self._jet = np.zeros(12), np.zeros(12), np.zeros(15)
         self._prm = gains.vector()
+        self._v6: compiled.BufferedFunction | None = None
         self._u, self._xi_dot = np.zeros(3), np.zeros(12)
         self._buffer, self._trigger = self.function.buffer()
         for i, arg in enumerate((self._z, self._xi, self._jet, self._prm)):
@@ -141,6 +142,13 @@ class Controller:
             if size > radius:
                 part *= radius / size
         return u.copy(), nxt
+
+    def lyapunov(self, z: Array, xi: Array, jet: Array, d: Array, D: Array) -> float:
+        """V_6 of (80) at (z, xi) and the jet of p_* at t, for the true disturbances (d, D) of (11)
+        (interpreted, through buffers: a few microseconds; built on first use)."""
+        if self._v6 is None:
+            self._v6 = compiled.BufferedFunction(law.lyapunov_function())
+        return float(self._v6(z, xi, jet_vector(jet), d, D, self._prm)[0][0])
 
     def diagnostics(self, z: Array, xi: Array, jet: Array) -> dict[str, Array | float]:
         """The canonical thrust T_3 of (62), ||T3d|| of (36) (>= epsilon in the domain) and x6 of (81)."""

@@ -265,3 +265,18 @@ def diagnostics_function() -> ca.Function:
     x6 = ca.vertcat(*(args[b] for b in X6_BLOCKS))
     return ca.Function("diagnostics", [z, xi, jet, prm], [T_3, norm, x6], ["z", "xi", "jet", "prm"],
                        ["T_3", "T3d_norm", "x6"])
+
+
+@lru_cache(maxsize=1)
+def lyapunov_function() -> ca.Function:
+    """V_6 of (80) at x6 = f_{6,t}(z, xi) of (81) for the true disturbances (d, D): (z[12], xi[12], jet[15],
+    d[3], D[3], prm) -> V6. Computable where the truth is known (a simulation, the SITL with constant winds)."""
+    s = build(False)
+    z, xi = ca.SX.sym("z", 12), ca.SX.sym("xi", 12)
+    jet, prm = ca.SX.sym("jet", 15), ca.SX.sym("prm", len(PARAM_NAMES))
+    d, D = ca.SX.sym("d", 3), ca.SX.sym("D", 3)
+    args = {**canonical_from_physical(z, jet, prm), "d_T": xi[0:3], "D_T": xi[3:6], "d_tau": xi[6:9],
+            "D_tau": xi[9:12]}
+    inner = ca.Function("inner", [s.x[b] for b in X6_BLOCKS] + [s.d, s.D, s.prm], [s.V[6]])
+    return ca.Function("V6", [z, xi, jet, d, D, prm], [inner(*(args[b] for b in X6_BLOCKS), d, D, prm)],
+                       ["z", "xi", "jet", "d", "D", "prm"], ["V6"])
