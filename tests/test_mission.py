@@ -183,3 +183,9 @@ def test_command_line_errors_have_no_traceback(tmp_path):
     assert out.returncode == 2 and "Traceback" not in out.stderr and str(bad) in out.stderr
     out = subprocess.run([sys.executable, "-m", "offboard.cli", "check"], capture_output=True, text=True)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_every_mission_key_is_in_the_readme_reference():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    missing = [name for name, _, doc in mission.describe() if f"`{name}`" not in readme or not doc]
+    assert not missing, f"undocumented mission keys (run tools/mission_reference.py): {missing}"
