@@ -14,8 +14,9 @@ What it does, in MAVLink terms (the facts are in the design notes on MAVLink):
   (MAV_CMD_REQUEST_MESSAGE 512, REQUEST_AUTOPILOT_CAPABILITIES 520, GET_HOME_POSITION 410). TIMESYNC
   requests (tc1 = 0) are answered with tc1 = the boot clock in ns and ts1 echoed.
 * Commands (COMMAND_LONG or COMMAND_INT, each answered by COMMAND_ACK addressed to the sender): arm/disarm
-  (400), DO_SET_MODE (176; SET_MODE too, without an ack, as PX4): OFFBOARD (main 6) only while setpoints
-  stream at >= 2 Hz; AUTO.LOITER (4/3) holds the position; AUTO.LAND (4/6) descends at ``LAND_SPEED_M_S``.
+  (400), NAV_LAND (21, a switch to AUTO.LAND), DO_SET_MODE (176; SET_MODE too, without an ack, as PX4):
+  OFFBOARD (main 6) only while setpoints stream at >= 2 Hz; AUTO.LOITER (4/3) holds the position; AUTO.LAND
+  (4/6) descends at ``LAND_SPEED_M_S``.
   Every rejection and every failsafe is also told in a STATUSTEXT.
 * Setpoints as PX4 takes them: SET_ATTITUDE_TARGET with the attitude and thrust_body (normalised per axis by
   ``vehicle.max_thrust_n``; without THRUST_BODY_SET the collective thrust along -z body), and
@@ -37,7 +38,8 @@ completes it carries the boot time of t = 0 in ms in ``result_param2``; telemetr
 state at t = T - that time, and the first physics step waits, in lockstep, for the setpoint answering the
 telemetry of t = 0). The sensor noise generator is re-seeded at t = 0, so a flight's noise does not depend
 on how long the bridge waited before it. A disarm in flight is accepted (PX4 would refuse it without the
-force flag) and freezes the simulation where it is: the emulator models no ground or crash. Deviations from PX4 are named here.
+force flag) and freezes the simulation where it is: the emulator models no ground or crash. LAND descends
+until the vehicle is disarmed. Deviations from PX4 are named here.
 """
 
 from __future__ import annotations
@@ -300,6 +302,9 @@ class Autopilot:
             self._send(self._home_position())
         elif command == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
             self._arm(msg)
+        elif command == MAV.MAV_CMD_NAV_LAND:  # PX4 takes it as a switch to AUTO.LAND (MAVSDK's action.land)
+            self._enter(MODE_LAND)
+            self._ack(msg, MAV.MAV_RESULT_ACCEPTED)
         elif command == MAV.MAV_CMD_DO_SET_MODE:
             result = self._set_mode(int(msg.param1), int(msg.param2), int(msg.param3))
             self._ack(msg, result, param2=(self.t0_boot_ms or 0) if result == MAV.MAV_RESULT_ACCEPTED else 0)

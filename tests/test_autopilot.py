@@ -178,6 +178,8 @@ def test_offboard_refused_without_a_setpoint_stream_and_accepted_with_one() -> N
         assert t0_ms > 0 and any("t = 0" in text for _, text in peer.texts)
         hb = await peer.heartbeat_where(lambda h: h.custom_mode == OFFBOARD)
         assert hb.armed and hb.px4_mode == (6, 0)
+        assert (await peer.command(mav.MAV_CMD_NAV_LAND)).accepted  # PX4: a switch to AUTO.LAND
+        await peer.heartbeat_where(lambda h: h.custom_mode == LAND)
         hold = await peer.set_mode(4, 3)
         assert hold.result == mav.MAV_RESULT_ACCEPTED
         await peer.heartbeat_where(lambda h: h.custom_mode == HOLD)
@@ -191,7 +193,8 @@ def test_offboard_refused_without_a_setpoint_stream_and_accepted_with_one() -> N
 
 @pytest.mark.parametrize("action", ["hold", "land"])
 def test_failsafe_when_setpoints_stop(action: str) -> None:
-    """Lockstep: the failsafe's STATUSTEXT comes with the telemetry of the step COM_OF_LOSS_T after the last setpoint."""
+    """Lockstep: the failsafe's STATUSTEXT comes with the telemetry of the step COM_OF_LOSS_T after the last
+    setpoint, and the vehicle then holds (stays) or lands (descends)."""
     mission = load(None)
     loss_s = 0.6
 

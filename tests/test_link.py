@@ -325,7 +325,8 @@ def test_fast_frames_equal_pymavlink_frames_and_sequence_advances(seed: int) -> 
         (stock.MAVLink_odometry_message,
          (7_000_000, 1, 12, *f[:3], f[3:7], *f[7:13], f[13:34], [0.0] * 21, 0, 1, 100),
          (7_000_000, *f[:3], *f[3:7], *f[7:13], *f[13:34], *[0.0] * 21, 1, 12, 0, 1, 100)),
-        (stock.MAVLink_winch_status_message, (9, f[0], f[1], f[2], 0.0, 0.0, 0, 1), (9, f[0], f[1], f[2], 0.0, 0.0, 1, 0)),
+        (stock.MAVLink_winch_status_message, (9, f[0], f[1], f[2], 0.0, 0.0, 0, 1),
+         (9, f[0], f[1], f[2], 0.0, 0.0, 1, 0)),
     ]
     for msg_type, fields, wire in cases:
         slow, fast = link.Codec(3, 25), link.Codec(3, 25)
