@@ -88,12 +88,20 @@ class ClosedLoopResult:
         return np.linalg.norm(self.z[:, 0:3] - self.desired_m, axis=1)
 
 
-class ControllerDomainError(RuntimeError):
-    """The state or an estimate left the controller's domain at time ``t_s``; ``result`` has the samples so far."""
+class LoopAborted(RuntimeError):
+    """The run stopped at time ``t_s`` for ``reason``; ``result`` has the samples so far."""
 
     def __init__(self, reason: str, t_s: float, result: ClosedLoopResult) -> None:
         super().__init__(f"t = {t_s:.3f} s: {reason}")
         self.reason, self.t_s, self.result = reason, t_s, result
+
+
+class ControllerDomainError(LoopAborted):
+    """The state or an estimate left the controller's domain (the law is undefined there), or diverged."""
+
+
+class CableSlackError(LoopAborted):
+    """The bridge's plant had a slack cable for longer in all than ``sim.max_slack_s``."""
 
 
 def plant_field(z: ca.SX, u: ca.SX, w: ca.SX, W: ca.SX, plant: ca.SX) -> ca.SX:
@@ -324,6 +332,11 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, substeps: int,
                                             _finish(run, [t[:k + 1]], [np.hstack([zs[:k + 1], xis[:k + 1]])],
                                                     start, k + 1, [us[:k + 1]])) from None
             xi = xi_next
+            if hybrid is not None and hybrid.plant.slack_time_s > run.mission.sim.max_slack_s:
+                result = _finish(run, [t[:k + 1]], [np.hstack([zs[:k + 1], xis[:k + 1]])], start, k + 1, [us[:k + 1]])
+                raise CableSlackError(f"the cable was slack for {hybrid.plant.slack_time_s:.3f} s in all, beyond "
+                                      f"sim.max_slack_s = {run.mission.sim.max_slack_s:g} s", float(t[k + 1]),
+                                      hybrid.truth(result))
         if progress is not None and t[k] >= next_report - 1e-9:
             progress(float(t[k]), float(np.linalg.norm(zs[k, 0:3] - jets[0, k])))
             next_report += progress_every_s

@@ -80,8 +80,8 @@ def run(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: flo
     try:
         result = closed_loop.simulate(m, duration_s=duration, rate_hz=rate_hz,
                                       progress=lambda t, e: display.update(t, e))
-    except closed_loop.ControllerDomainError as exc:
-        result, failsafe = exc.result, f"controller domain left at t = {exc.t_s:.3f} s: {exc.reason}"
+    except closed_loop.LoopAborted as exc:
+        result, failsafe = exc.result, f"t = {exc.t_s:.3f} s: {exc.reason}"
     finally:
         display.done()
     if len(result.t_s) and failsafe is None:
