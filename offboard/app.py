@@ -153,21 +153,22 @@ class Flight:
                 self.m.link.target_system, self.m.link.target_component):
             self._on_heartbeat(event)
         elif isinstance(event, link.StatusText):
-            self.log.event(self._now_t(), "warning" if event.severity <= mavlink.MAV_SEVERITY_WARNING else "info",
+            self.log.event(self.now_t(), "warning" if event.severity <= mavlink.MAV_SEVERITY_WARNING else "info",
                            f"autopilot: {event.text}")
 
     def _on_heartbeat(self, hb: link.Heartbeat) -> None:
         if hb.armed != self.tm.armed:
-            self.log.event(self._now_t(), "info", "armed" if hb.armed else "disarmed")
+            self.log.event(self.now_t(), "info", "armed" if hb.armed else "disarmed")
         if hb.px4_mode != self.tm.mode:
-            self.log.event(self._now_t(), "info", f"mode {px4_mode_name(hb.px4_mode)}")
+            self.log.event(self.now_t(), "info", f"mode {px4_mode_name(hb.px4_mode)}")
         self.tm.armed, self.tm.mode = hb.armed, hb.px4_mode
         flying = self.t0_ms is not None and not self.finished.done()
         if flying and (hb.px4_mode != PX4_OFFBOARD or not hb.armed):
             self.abort(f"the autopilot left OFFBOARD (now {px4_mode_name(hb.px4_mode)}, "
                        f"{'armed' if hb.armed else 'disarmed'})")
 
-    def _now_t(self) -> float | None:
+    def now_t(self) -> float | None:
+        """Flight time of the latest vehicle state (None before t = 0), for events."""
         if self.t0_ms is None or self.tm.vehicle is None:
             return None
         return max(0.0, (self.tm.vehicle.stamp_ms - self.t0_ms) * 1e-3)
@@ -179,7 +180,7 @@ class Flight:
             return
         if self.load_link is None and ld.stamp_ms < v.stamp_ms:
             return  # one link, one clock: wait for the load's state of this stamp
-        if v.stamp_ms - self.last_stamp_ms > 0 and self.last_stamp_ms >= 0:
+        if self.last_stamp_ms >= 0:
             interval = (v.stamp_ms - self.last_stamp_ms) * 1e-3
             if interval > self.m.link.telemetry_timeout_s:
                 self.gaps += 1
@@ -234,7 +235,7 @@ class Flight:
         predicted = float(tension(Params(M, m, length), z, u, w_hat, W_hat))
         if predicted < self.m.link.tension_warn_n and not self._tension_warned:
             self._tension_warned = True
-            self.log.event(self._now_t(), "warning", f"predicted cable tension {predicted:.3f} N below "
+            self.log.event(self.now_t(), "warning", f"predicted cable tension {predicted:.3f} N below "
                                                      f"link.tension_warn_n = {self.m.link.tension_warn_n} N")
         return predicted
 
@@ -253,7 +254,7 @@ class Flight:
         """A failsafe: stop the law (nothing more is sent) and let the flight's coroutine command HOLD."""
         if self.failsafe is None and not self.finished.done():
             self.failsafe = reason
-            self.log.event(self._now_t(), "error", FAILSAFE_PREFIX + reason)
+            self.log.event(self.now_t(), "error", FAILSAFE_PREFIX + reason)
             self.finished.set_result(None)
 
     def finish(self) -> None:
@@ -274,7 +275,7 @@ class Flight:
             ack = await self.link.command_long(m.link.target_system, m.link.target_component, command, *params)
         except link.CommandTimeout:
             raise FlightError(f"{what}: no COMMAND_ACK from the autopilot", 1) from None
-        self.log.event(self._now_t(), "info" if ack.accepted else "error",
+        self.log.event(self.now_t(), "info" if ack.accepted else "error",
                        f"{what}: {result_name(ack.result)}")
         return ack
 
@@ -314,7 +315,7 @@ class Flight:
         try:
             await self._hand_back()
         except FlightError as exc:
-            self.log.event(self._now_t(), "error", exc.reason)
+            self.log.event(self.now_t(), "error", exc.reason)
             print(f"warning: {exc.reason}", file=sys.stderr)
 
     async def _hand_back(self) -> None:
@@ -396,12 +397,12 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
             failsafe = flight.failsafe
             exit_code = 3 if failsafe else 0
         except asyncio.CancelledError:  # Ctrl-C: the log is closed below; ask the vehicle to hold
-            log.event(flight._now_t(), "error", "interrupted: HOLD sent")
+            log.event(flight.now_t(), "error", "interrupted: HOLD sent")
             flight.send_hold()
             raise
         except FlightError as exc:
             failsafe, exit_code = exc.reason, exc.exit_code
-            log.event(flight._now_t(), "error", exc.reason)
+            log.event(flight.now_t(), "error", exc.reason)
         finally:
             beat.cancel()
             for undo in unsubscribe:

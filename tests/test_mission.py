@@ -87,19 +87,25 @@ broken = st.one_of(
 )
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(case=broken, name=st.from_regex(r"[a-z][a-z_]{2,10}", fullmatch=True), sign=st.sampled_from([-1.0, 0.0]))
 def test_broken_missions_exit_2_with_one_line(case, name, sign, tmp_path_factory, capsys):
     table = tomllib.loads(BASELINE.read_text())
     kind, where = case
     hints = {k: h for k, h, _ in KEYS}
+    checks = {k: c for k, _, c in KEYS}
     if kind == "wrong type":
         set_key(table, where, WRONG_TYPE[hints[where]])
         expect = where
     elif kind == "out of range":
-        value = -1 if hints[where] is int else (sign if where.split(".")[0] != "faults" else 2.0)
-        if where.startswith("faults.") and "probability" not in where:
-            value = -1.0 if hints[where] is not int else -1
+        check = checks[where]
+        if check is mission.probability:
+            value = 1.0 - 2.0 * sign if sign else 1.5          # above 1 (or below 0)
+        elif check is mission.positive:
+            value = int(sign) if hints[where] is int else sign  # 0 or negative
+        else:
+            value = -1 if hints[where] is int else -1.0         # non_negative: negative
         set_key(table, where, value)
         expect = where
     elif kind == "missing":
