@@ -76,8 +76,9 @@ VEHICLE_STREAMS = {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG
                    MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, MAV.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
                    MAV.MAVLINK_MSG_ID_HOME_POSITION: 0.0, MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0}
 LOAD_STREAMS = {MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_WINCH_STATUS: "tel"}
-STATE_MESSAGES = frozenset((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
-                            MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, MAV.MAVLINK_MSG_ID_WINCH_STATUS))
+STATE_MESSAGES = {"vehicle": frozenset((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
+                                        MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)),
+                  "load": frozenset((MAV.MAVLINK_MSG_ID_ODOMETRY,))}
 NAN21 = [math.nan] + [0.0] * 20   # covariance unknown
 ODOMETRY = MAV.MAVLink_odometry_message
 # frame_id LOCAL_NED, child_frame_id BODY_FRD, reset_counter, estimator_type, quality (in wire order)
@@ -189,6 +190,7 @@ class Autopilot:
         self._refusals: dict[str, int] = {}      # reason -> boot us of its last STATUSTEXT (rate limit)
         self._periods = {"vehicle": self._default_periods(VEHICLE_STREAMS),
                          "load": self._default_periods(LOAD_STREAMS)}
+        self._update_state_streams()
         self._out: list[bytes] = []
         self._builders = self._make_builders()
         self._steps_per_s = max(1, round(1e6 / self.step_us))
@@ -221,10 +223,14 @@ class Autopilot:
     def t0_boot_ms(self) -> int | None:
         return None if self.t0_k is None else (self.t0_k * self.step_us) // 1000
 
+    @property
+    def offboard_flight(self) -> bool:
+        """Flying, armed, in OFFBOARD: the phase the lockstep clock serves."""
+        return self.flying and self.armed and self.mode == MODE_OFFBOARD
+
     def awaiting_setpoint(self) -> bool:
-        """Lockstep gate: flying in OFFBOARD and no setpoint yet answers the latest telemetry's stamp."""
-        return (self.flying and self.armed and self.mode == MODE_OFFBOARD
-                and self.setpoint_stamp_ms < self.telemetry_stamp_ms)
+        """Lockstep gate: in offboard flight, and no setpoint yet answers the latest whole state sample."""
+        return self.offboard_flight and self.setpoint_stamp_ms < self.telemetry_stamp_ms
 
     def _default_periods(self, streams: dict[int, object]) -> dict[int, int]:
         steps_per_s = 1e6 / self.step_us
@@ -365,6 +371,7 @@ class Autopilot:
             else:
                 period = max(1, round(interval_us / self.step_us))
             self._periods[kind][msg_id] = period
+        self._update_state_streams()
         return MAV.MAV_RESULT_ACCEPTED
 
     def _request_message(self, msg: MAV.MAVLink_message, msg_id: int, to_load: bool) -> None:
@@ -513,17 +520,31 @@ class Autopilot:
             # MAVProxy) then reads the autopilot's, and its PX4 mode names keep working.
             self._send(self._load_heartbeat(), load=True)
             self._send(self._heartbeat())
-        sent_state = False
+        sent = {"vehicle": False, "load": False}
         k = self.k
-        for kind, load in (("vehicle", False), ("load", True)):
+        for kind in ("vehicle", "load"):
             builders = self._builders[kind]
             for msg_id, period in self._periods[kind].items():
                 if period > 0 and k % period == 0:
                     self._out.append(builders[msg_id]())
-                    sent_state = sent_state or msg_id in STATE_MESSAGES
-        if sent_state:
+                    sent[kind] = sent[kind] or msg_id in STATE_MESSAGES[kind]
+        if self._complete_sample(sent):
             self.telemetry_stamp_ms = self.boot_ms
         self._noisy = None
+
+    def _complete_sample(self, sent: dict[str, bool]) -> bool:
+        """Whether this step's telemetry is a whole state sample (vehicle and load), the lockstep's unit.
+
+        With the rates the peer asked for, a step that carries only part of the state (say the vehicle's
+        ODOMETRY at 250 Hz while the load's comes at 50 Hz) is not waited for. When one body's state is
+        switched off altogether, the other's alone makes the sample.
+        """
+        streams = self._state_streams
+        return all(sent[kind] or not streams[kind] for kind in sent) and any(sent.values())
+
+    def _update_state_streams(self) -> None:
+        self._state_streams = {kind: any(self._periods[kind].get(msg_id, 0) > 0 for msg_id in ids)
+                               for kind, ids in STATE_MESSAGES.items()}
 
     def _make_builders(self) -> dict[str, dict[int, Callable[[], bytes]]]:
         """Per component, message id -> the frame of that message now (telemetry on the fast path)."""

@@ -15,7 +15,10 @@ Clocks. One step is 1/``autopilot.telemetry_hz`` (rounded to a whole microsecond
 * Lockstep: while the vehicle flies in OFFBOARD, after sending a step's telemetry stamped T (time_boot_ms of
   LOCAL_POSITION_NED and ATTITUDE_QUATERNION; ODOMETRY's time_usec // 1000) the bridge waits for a setpoint
   whose time_boot_ms is >= T (the app echoes the stamp of the telemetry it answers), then steps at once. A
-  setpoint with an older stamp is applied but does not release the step. With no such setpoint for
+  setpoint with an older stamp is applied but does not release the step. Only steps whose telemetry is a
+  whole state sample (a vehicle state message and the load's ODOMETRY; with one body's stream switched off,
+  the other's) wait: if the peer lowers the rates (SET_MESSAGE_INTERVAL), the steps between its samples run
+  without waiting, still as fast as possible. With no such setpoint for
   ``autopilot.lockstep_timeout_s`` of wall time the bridge runs on by itself in real time (so a dead peer
   meets the offboard-loss failsafe), and goes back to lockstep at the next valid setpoint. Before the flight
   starts (physics frozen at the initial state) and after it leaves OFFBOARD (hold, land) the clock is real
@@ -242,10 +245,13 @@ class Bridge:
             self.step()
             if duration_s is not None and autopilot.t0_k is not None and autopilot.time_s >= duration_s - 1e-9:
                 break
-            if self.lockstep and not self._free_running and autopilot.awaiting_setpoint():
-                if not await self._wait_answer():
-                    self.stats.lockstep_timeouts += 1
-                    self._free_running = True
+            if self.lockstep and not self._free_running and autopilot.offboard_flight:
+                if autopilot.awaiting_setpoint():
+                    if not await self._wait_answer() and not self._stop.is_set():
+                        self.stats.lockstep_timeouts += 1
+                        self._free_running = True
+                else:
+                    await asyncio.sleep(0)  # a step without a whole state sample: no answer to wait for
                 deadline = loop.time()
                 continue
             deadline += dt

@@ -50,11 +50,14 @@ def bridge_process(*overrides: str, lockstep: bool = False, connect_port: int | 
     finally:
         if proc.poll() is None:
             proc.terminate()
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        try:
+            out, _ = proc.communicate(timeout=5)
+            lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
+            if lines and "ready" in locals():
+                ready["done"] = lines[-1]  # the bridge's summary, for a caller that kept the dict
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
         for stream in (proc.stdout, proc.stderr):
             if stream is not None:
                 stream.close()
@@ -492,3 +495,36 @@ def test_hover_setpoint_holds_the_equilibrium_end_to_end(output: str) -> None:
                                                            rel_tol=1e-5)
 
     asyncio.run(main())
+
+
+def test_lockstep_waits_only_for_whole_samples_at_the_rates_the_peer_asked_for() -> None:
+    """Position and load at 50 Hz, the vehicle's ODOMETRY still at 250 Hz: the bridge waits for an answer at
+    each whole sample (every 5th step) and runs the steps between without waiting: no lockstep timeout."""
+    mission = load(None)
+
+    async def main(port: int) -> None:
+        peer = await Peer.connect(port)
+        for component, msg_id in ((1, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED), (25, mav.MAVLINK_MSG_ID_ODOMETRY)):
+            ack = await peer.lk.command_long(1, component, mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 20_000)
+            assert ack.accepted and ack.component == component
+        peer.answer = hover_answer(mission)
+        await asyncio.sleep(0.3)
+        assert (await peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)).accepted
+        offboard = await peer.set_mode(6)
+        assert offboard.accepted
+        start = len(peer.messages)
+        await peer.lk.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED"
+                               and m.time_boot_ms >= offboard.result_param2 + 3000, 30)
+        flight = peer.messages[start:]
+        lpn = [m.time_boot_ms for m in flight if m.get_type() == "LOCAL_POSITION_NED"]
+        odo = [m.time_usec // 1000 for m in flight if m.get_type() == "ODOMETRY" and m.get_srcComponent() == 1]
+        assert set(np.diff(lpn)) == {20} and set(np.diff(odo)) == {4}
+        process = ready["process"]
+        process.terminate()  # while the peer still answers: the summary counts the flight's timeouts only
+        await asyncio.get_running_loop().run_in_executor(None, process.wait)
+        peer.lk.close()
+
+    with bridge_process(lockstep=True) as ready:
+        asyncio.run(main(ready["port"]))
+    print(ready["process"].stderr.read() if not ready["process"].stderr.closed else "closed")
+    assert ready["done"]["lockstep_timeouts"] == 0 and ready["done"]["flight_time_s"] >= 3.0
