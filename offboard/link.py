@@ -1,7 +1,7 @@
 """MAVLink 2 on asyncio: the offboard app's link, its setpoint builders and telemetry decoders.
 
-The one place where the controller's force (newtons, ENU, the paper's frame) becomes what a real autopilot
-takes on the wire (see the design notes on MAVLink), always through :mod:`offboard.frames`:
+The one place where the controller's force u of (82) (newtons, ENU, the paper's frame) becomes what a real
+autopilot takes on the wire (see the design notes on MAVLink), always through :mod:`offboard.frames`:
 
 * ``thrust_body`` (fully actuated vehicle): SET_ATTITUDE_TARGET (82) with the level attitude of heading
   ``vehicle.yaw_deg`` and the MAVLink 2 extension ``thrust_body[3]``: the force in body FRD, divided per axis by
@@ -15,7 +15,8 @@ takes on the wire (see the design notes on MAVLink), always through :mod:`offboa
 
 Transport: an :class:`asyncio.DatagramProtocol` feeds each datagram to the generated v20 parser (a datagram
 may carry several messages; a bad one is counted as a drop and the rest of the datagram is still read).
-``udpin:HOST:PORT`` binds and learns the peer from its first packet; ``udpout:HOST:PORT`` sends first.
+``udpin:HOST:PORT`` binds and learns the peer from its packets (replies go to the latest sender; nothing is
+sent before the first); ``udpout:HOST:PORT`` sends first, from a free local port.
 A serial device (``/dev/ttyACM0:921600``) is read and written by two small threads through pymavlink's
 ``mavserial`` (pyserial), handing bytes to the same parser on the loop.
 """
