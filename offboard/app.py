@@ -231,8 +231,7 @@ class Flight:
         M, m = self.belief.M, self.belief.m
         w_hat = m * xi[0:3]
         W_hat = M * ((M + m) / M * xi[3:6] + xi[0:3])
-        length = float(np.linalg.norm(z[3:6] - z[0:3]))
-        predicted = float(tension(Params(M, m, length), z, u, w_hat, W_hat))
+        predicted = float(tension(self.belief, z, u, w_hat, W_hat))
         if predicted < self.m.link.tension_warn_n and not self._tension_warned:
             self._tension_warned = True
             self.log.event(self.now_t(), "warning", f"predicted cable tension {predicted:.3f} N below "

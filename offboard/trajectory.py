@@ -116,9 +116,18 @@ class Lemniscate:
         for _ in range(MAX_ORDER):
             rows.append(ca.jacobian(rows[-1], t))
         self._f = ca.Function("lemniscate_jet", [t], [ca.horzcat(*rows)])
+        # The control loop asks for one time at a time: call through preallocated buffers (no conversions).
+        self._t, self._out = np.zeros(1), np.zeros(3 * (MAX_ORDER + 1))
+        self._buffer, self._trigger = self._f.buffer()
+        self._buffer.set_arg(0, memoryview(self._t))
+        self._buffer.set_res(0, memoryview(self._out))
 
     def jet(self, t: float | ArrayLike, order: int = MAX_ORDER) -> Array:
         _check_order(order)
+        if np.ndim(t) == 0:
+            self._t[0] = t
+            self._trigger()
+            return self._out.reshape(MAX_ORDER + 1, 3)[: order + 1].copy()  # column-major (3, 6) = rows of 3
         ts = np.atleast_1d(np.asarray(t, dtype=float))
         values = np.asarray(self._f(ts.reshape(1, -1)))  # (3, 6 N): column blocks per time
         out = values.reshape(3, ts.size, MAX_ORDER + 1).transpose(2, 1, 0)[: order + 1]
