@@ -398,20 +398,21 @@ def default_mission_text() -> str:
     return resources.files("offboard.missions").joinpath("default.toml").read_text(encoding="utf-8")
 
 
+def keys(cls: type = Mission, prefix: str = "") -> list[tuple[str, Any, dataclasses.Field]]:
+    """(dotted key, type hint, field) of every mission key (the leaves of the section dataclasses)."""
+    rows: list[tuple[str, Any, dataclasses.Field]] = []
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in ("source", "table"):
+            continue
+        if dataclasses.is_dataclass(hints[f.name]):
+            rows += keys(hints[f.name], prefix + f.name + ".")
+        else:
+            rows.append((prefix + f.name, hints[f.name], f))
+    return rows
+
+
 def describe() -> list[tuple[str, str, str]]:
     """(key, default, description) for every mission key, for the README's mission reference."""
-    rows: list[tuple[str, str, str]] = []
-
-    def walk(cls: type, prefix: str) -> None:
-        hints = get_type_hints(cls)
-        for f in dataclasses.fields(cls):
-            if f.name in ("source", "table"):
-                continue
-            if dataclasses.is_dataclass(hints[f.name]):
-                walk(hints[f.name], prefix + f.name + ".")
-                continue
-            default = "required" if f.default is dataclasses.MISSING else repr(f.default)
-            rows.append((prefix + f.name, default, f.metadata.get("doc", "")))
-
-    walk(Mission, "")
-    return rows
+    return [(name, "required" if f.default is dataclasses.MISSING else repr(f.default), f.metadata.get("doc", ""))
+            for name, _, f in keys()]

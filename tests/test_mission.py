@@ -1,42 +1,22 @@
 """Missions: every broken key is refused with exit 2 and one line naming the file, the key and why."""
 
-import dataclasses
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
-from typing import get_type_hints
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from offboard import cli, mission
-from offboard.mission import Mission, MissionError, Vec3
+from offboard.mission import MissionError, Vec3
 
 BASELINE = Path("missions/paper/baseline.toml")
 MISSIONS = sorted(Path("missions").rglob("*.toml"))
 
 
-def leaf_keys():
-    """(dotted key, type hint, check) of every mission key."""
-    out = []
-
-    def walk(cls, prefix):
-        hints = get_type_hints(cls)
-        for f in dataclasses.fields(cls):
-            if f.name in ("source", "table"):
-                continue
-            if dataclasses.is_dataclass(hints[f.name]):
-                walk(hints[f.name], prefix + f.name + ".")
-            else:
-                out.append((prefix + f.name, hints[f.name], f.metadata.get("check")))
-
-    walk(Mission, "")
-    return out
-
-
-KEYS = leaf_keys()
+KEYS = [(name, hint, f.metadata.get("check")) for name, hint, f in mission.keys()]
 WRONG_TYPE = {float: "fast", float | None: "fast", int: 1.5, bool: "yes", str: 7, Vec3: [1.0, 2.0],
               Vec3 | None: "up", tuple[float, float]: [1.0], tuple[float, ...]: "soon", tuple[Vec3, ...]: [[1, 2]]}
 RANGED = [(k, h) for k, h, c in KEYS if c in (mission.positive, mission.non_negative, mission.probability)
