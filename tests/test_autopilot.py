@@ -285,7 +285,8 @@ def test_requests_message_intervals_timesync_and_the_load_stream() -> None:
         window = peer.messages[start:]
         lpn = [m.time_boot_ms for m in window if m.get_type() == "LOCAL_POSITION_NED"]
         odo = [m for m in window if m.get_type() == "ODOMETRY" and m.get_srcComponent() == 1]
-        assert set(np.diff(lpn)) == {100} and abs(len(odo) / len(lpn) - 25) <= 3
+        inside = [m for m in odo if lpn[0] <= m.time_usec // 1000 < lpn[-1]]
+        assert set(np.diff(lpn)) == {100} and len(inside) == 25 * (len(lpn) - 1)  # still 250 Hz
         # TIMESYNC: tc1 = the autopilot's clock (ns), ts1 echoed.
         peer.lk.send(mav.MAVLink_timesync_message(0, 123456789))
         sync = await peer.lk.wait_for(lambda m: m.get_type() == "TIMESYNC", 2)

@@ -68,6 +68,7 @@ def test_mavsdk_sees_px4_arms_flies_offboard_acceleration_and_disarms() -> None:
                 await action.arm()
                 assert await first(telemetry.subscribe_armed(), bool, 5.0)
                 await offboard.set_acceleration_ned(AccelerationNed(1.0, 0.0, 0.0))  # 1 m/s^2 north
+                await asyncio.sleep(0.3)  # MAVSDK streams it at 20 Hz: the proof of life OFFBOARD needs
                 await offboard.start()
                 assert await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5.0)
                 moved = await first(telemetry.subscribe_position_velocity_ned(),
