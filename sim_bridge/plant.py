@@ -234,8 +234,9 @@ class Plant:
     """Vehicle and slung load stepped at the bridge's period with zero-order-hold inputs.
 
     ``step(dt, force, w, W)`` holds the commanded force and both winds for dt seconds. Taut steps use one
-    Dormand-Prince (5)4 solve (scipy's ``dopri5``, re-initialised per step) followed by the projection onto
-    the constraint; a step near a transition (tension below ``EVENT_GUARD_FRACTION`` of the load's weight at
+    LSODA solve (scipy's ``ode('lsoda')``, re-initialised per step; not ``dopri5``, whose wrapper keeps
+    a reference per call and so grows the memory at every step) followed by the projection onto the
+    constraint; a step near a transition (tension below ``EVENT_GUARD_FRACTION`` of the load's weight at
     either end, or slack) is re-integrated with ``solve_ivp`` and terminal events (tension = 0 going down;
     |P - p| = l going up) or, slack without a lag, in closed form; transitions are located to the solver's
     tolerance.
@@ -248,7 +249,7 @@ class Plant:
         self._alpha, self._tau = params.constraint_rate_1_s, params.actuator_time_constant_s
         self._rigid = params.cable_model == "rigid"
         self._guard_n = EVENT_GUARD_FRACTION * self._m * self._g
-        self._solver = ode(self._taut_rhs).set_integrator("dopri5", rtol=params.rtol, atol=params.atol,
+        self._solver = ode(self._taut_rhs).set_integrator("lsoda", rtol=params.rtol, atol=params.atol,
                                                           nsteps=10000)
         # Inputs of the step being integrated: command, applied force at its start, its start time, winds.
         self._u_cmd = [0.0, 0.0, 0.0]
@@ -339,7 +340,7 @@ class Plant:
 
     @property
     def solver_drift_m(self) -> float:
-        """The cable length error the last taut dopri5 step left before its projection, m (a diagnostic)."""
+        """The cable length error the last taut solver step left before its projection, m (a diagnostic)."""
         return self._drift_m
 
     @property
@@ -403,7 +404,7 @@ class Plant:
         return _field(y.tolist(), self._force_at(t), self._w, self._W, 0.0, self._M, self._m, self._g)
 
     def _fast_taut_step(self, t1: float) -> bool:
-        """One dopri5 solve of the taut motion; False (state untouched) if the step may cross a transition."""
+        """One LSODA solve of the taut motion; False (state untouched) if the step may cross a transition."""
         if not self._rigid and self._tension_at(self._t0, self._y) < self._guard_n:
             return False
         solver = self._solver

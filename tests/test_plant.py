@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 from typing import Callable
 
@@ -168,7 +169,7 @@ def test_cable_length_error_over_60_s_of_flight() -> None:
     assert plant.slack_time_s == 0.0 and plant.time_s == pytest.approx(60.0)
     assert worst < 1e-3
     assert worst < 1e-12  # what it is in practice: rounding
-    assert worst_drift < 1e-9  # what one dopri5 step leaves before its projection
+    assert worst_drift < 1e-9  # what one solver step leaves before its projection
     assert np.linalg.norm(plant.load_velocity_m_s) > 0.1  # it did fly
 
 
@@ -381,3 +382,19 @@ def test_reset_puts_a_near_constraint_state_on_the_cable_and_keeps_an_approachin
     np.testing.assert_allclose(momentum(plant.params, plant.z), [0.0, 0.0, 1.1 * 0.3], atol=1e-15)
     plant.reset((0.0, 0.0, 0.0), (0.0, 0.0, 1.1), (0.0, 0.0, 0.0), (0.0, 0.0, -0.3))
     assert plant.slack
+
+
+def test_stepping_keeps_no_memory_per_step():
+    """A long flight must not grow the heap: no Python object may be left behind per step (the bridge steps
+    the plant 250 times a second for as long as it runs)."""
+    plant = Plant(PlantParams(1.1, 0.4, 1.1))
+    plant.reset([0.0, 0.0, 0.0], [0.0, 0.0, 1.1])
+    hover = [0.0, 0.0, 1.5 * 9.81]
+    for _ in range(200):
+        plant.step(0.004, hover, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    gc.collect()
+    before = len(gc.get_objects())
+    for _ in range(2000):
+        plant.step(0.004, hover, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    gc.collect()
+    assert len(gc.get_objects()) - before < 50
