@@ -234,9 +234,9 @@ class Plant:
     """Vehicle and slung load stepped at the bridge's period with zero-order-hold inputs.
 
     ``step(dt, force, w, W)`` holds the commanded force and both winds for dt seconds. Taut steps use one
-    LSODA solve (scipy's ``ode('lsoda')``, re-initialised per step; not ``dopri5``, whose wrapper keeps
-    a reference per call and so grows the memory at every step) followed by the projection onto the
-    constraint; a step near a transition (tension below ``EVENT_GUARD_FRACTION`` of the load's weight at
+    VODE solve (scipy's ``ode('vode')``, Adams, re-initialised per step; in scipy 1.17 the ``dopri5``
+    wrapper keeps a Python reference and ``lsoda`` native memory at every call, so a long run grows) followed
+    by the projection onto the constraint; a step near a transition (tension below ``EVENT_GUARD_FRACTION`` of the load's weight at
     either end, or slack) is re-integrated with ``solve_ivp`` and terminal events (tension = 0 going down;
     |P - p| = l going up) or, slack without a lag, in closed form; transitions are located to the solver's
     tolerance.
@@ -249,7 +249,7 @@ class Plant:
         self._alpha, self._tau = params.constraint_rate_1_s, params.actuator_time_constant_s
         self._rigid = params.cable_model == "rigid"
         self._guard_n = EVENT_GUARD_FRACTION * self._m * self._g
-        self._solver = ode(self._taut_rhs).set_integrator("lsoda", rtol=params.rtol, atol=params.atol,
+        self._solver = ode(self._taut_rhs).set_integrator("vode", rtol=params.rtol, atol=params.atol,
                                                           nsteps=10000)
         # Inputs of the step being integrated: command, applied force at its start, its start time, winds.
         self._u_cmd = [0.0, 0.0, 0.0]
@@ -404,7 +404,7 @@ class Plant:
         return _field(y.tolist(), self._force_at(t), self._w, self._W, 0.0, self._M, self._m, self._g)
 
     def _fast_taut_step(self, t1: float) -> bool:
-        """One LSODA solve of the taut motion; False (state untouched) if the step may cross a transition."""
+        """One VODE solve of the taut motion; False (state untouched) if the step may cross a transition."""
         if not self._rigid and self._tension_at(self._t0, self._y) < self._guard_n:
             return False
         solver = self._solver

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 from typing import Callable
 
 import numpy as np
@@ -385,16 +386,24 @@ def test_reset_puts_a_near_constraint_state_on_the_cable_and_keeps_an_approachin
 
 
 def test_stepping_keeps_no_memory_per_step():
-    """A long flight must not grow the heap: no Python object may be left behind per step (the bridge steps
-    the plant 250 times a second for as long as it runs)."""
+    """A long flight must not grow the memory: no Python object and no native memory may be left behind per
+    step (the bridge steps the plant 250 times a second for as long as it runs)."""
     plant = Plant(PlantParams(1.1, 0.4, 1.1))
     plant.reset([0.0, 0.0, 0.0], [0.0, 0.0, 1.1])
     hover = [0.0, 0.0, 1.5 * 9.81]
-    for _ in range(200):
+    for _ in range(500):
+        plant.step(0.004, hover, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    rss = _rss_bytes()
+    gc.collect()
+    objects = len(gc.get_objects())
+    for _ in range(5000):
         plant.step(0.004, hover, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
     gc.collect()
-    before = len(gc.get_objects())
-    for _ in range(2000):
-        plant.step(0.004, hover, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-    gc.collect()
-    assert len(gc.get_objects()) - before < 50
+    assert len(gc.get_objects()) - objects < 50
+    assert _rss_bytes() - rss < 2_000_000  # a leak of a few hundred bytes a step shows as megabytes here
+
+
+def _rss_bytes() -> int:
+    """Resident set size of this process (Linux)."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")

@@ -126,17 +126,11 @@ def main() -> None:
             for _ in range(per_minute):
                 harness.cycle()
         gc.collect()
-        objects = gc.get_objects()
-        solout = sum(1 for o in objects if type(o).__name__ == "method" and o.__name__ == "_solout")
-        samples.append((rss_mb(), len(objects), solout))
-        del objects
-        print(f"  t = {minute:2d} min: {samples[-1][0]:7.1f} MB, {samples[-1][1]} objects "
-              f"({solout} bound methods dopri5._solout)")
+        samples.append((rss_mb(), len(gc.get_objects())))
+        print(f"  t = {minute:2d} min: {samples[-1][0]:7.1f} MB, {samples[-1][1]} objects")
     if len(samples) > 2:
         growth = samples[-1][0] - samples[1][0]
-        print(f"  growth from minute 1 to the end: {growth:+.1f} MB, {samples[-1][1] - samples[1][1]:+d} objects, "
-              f"of which {samples[-1][2] - samples[1][2]:+d} dopri5._solout (scipy.integrate.ode keeps one per "
-              f"integrate() call)")
+        print(f"  growth from minute 1 to the end: {growth:+.1f} MB, {samples[-1][1] - samples[1][1]:+d} objects")
     print(udp_figures(args.mission, min(args.seconds, 20.0)))
 
 
