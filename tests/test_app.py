@@ -269,3 +269,26 @@ def test_hover_equilibrium_force_on_the_wire(output):
         assert decoded.type_mask == 3135 and decoded.coordinate_frame == mav.MAV_FRAME_LOCAL_NED
         accel = np.array([decoded.afx, decoded.afy, decoded.afz])
         assert np.allclose(link.acceleration_ned_to_force(accel, m.autopilot.accel_mass_kg), force_ned, atol=1e-4)
+
+
+def test_slungload_sitl_alone_speaks_px4_to_a_listening_peer(tmp_path):
+    """`slungload sitl --connect` sends first, as PX4's SITL does toward an offboard API on 14540."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.bind(("127.0.0.1", 0))
+        peer.settimeout(30)
+        port = peer.getsockname()[1]
+        bridge = subprocess.Popen([*SLUNGLOAD, "sitl", "--connect", f"udpout:127.0.0.1:{port}"], cwd=tmp_path,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            ready = json.loads(bridge.stdout.readline())
+            assert ready["sitl"] == "ready"
+            codec = mav.MAVLink(None, 255, 190)
+            heartbeats = []
+            while not heartbeats:
+                heartbeats = [m for m in codec.parse_buffer(peer.recv(4096)) or []
+                              if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+            assert heartbeats[0].autopilot == mav.MAV_AUTOPILOT_PX4
+        finally:
+            bridge.send_signal(signal.SIGINT)
+            out, _ = bridge.communicate(timeout=30)
+    assert bridge.returncode == 0 and json.loads(out.splitlines()[-1])["sitl"] == "done"

@@ -326,3 +326,35 @@ def test_kill_9_keeps_every_complete_chunk_and_recover_indexes_them(tmp_path: Pa
                           text=True, timeout=120)
     assert done.returncode in (0, 3), done.stdout + done.stderr
     assert official(other)["counts"] == seen["counts"]
+
+
+@pytest.fixture(scope="module")
+def real_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Logs written by the product itself: `slungload sim --log` and `slungload fly` (SITL, lockstep)."""
+    where = tmp_path_factory.mktemp("real")
+    baseline = str(Path(__file__).resolve().parents[1] / "missions" / "paper" / "baseline.toml")
+    logs = {}
+    for kind in ("sim", "fly"):
+        logs[kind] = where / f"{kind}.mcap"
+        done = subprocess.run([sys.executable, "-m", "offboard.cli", kind, baseline, "--duration", "4", "--quiet",
+                               "--log", str(logs[kind])], cwd=where, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+    return logs
+
+
+@pytest.mark.parametrize("kind", ["sim", "fly"])
+def test_product_logs_open_in_every_reader(real_logs: dict[str, Path], kind: str, node_reader: Path) -> None:
+    """The official reader, the TypeScript @mcap/core (indexed and streaming) and pymcap-cli doctor agree on
+    the channels, schemas and message counts of a real flight log."""
+    path = real_logs[kind]
+    seen = official(path)
+    expected = {"/state", "/desired", "/control", "/estimates", "/tension", "/lyapunov", "/tf", "/scene", "/log"}
+    assert expected | ({"/link"} if kind == "fly" else set()) == set(seen["counts"])
+    assert seen["counts"]["/state"] == seen["statistics"]["/state"] >= 4 * 100
+    for mode in ("indexed", "stream"):
+        ts = node_read(node_reader, mode, path)
+        assert ts["counts"] == seen["counts"], mode
+        assert sorted({s["name"] for s in ts["schemas"]}) == sorted({s for _, s, _ in seen["topics"].values()})
+    done = doctor(path)
+    findings = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
+    assert done.returncode == 0 and not [f for f in findings if f.get("severity") in ("error", "warning")]
