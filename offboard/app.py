@@ -45,7 +45,7 @@ from offboard import mission as mission_mod
 from offboard.closed_loop import domain_reason
 from offboard.control.controller import Controller
 from offboard.flatness import equilibrium
-from offboard.frames import enu_to_ned, slung_state
+from offboard.frames import enu_to_ned
 from offboard.log import FlightLog, LinkHealth, LogSample
 from offboard.metrics import compute_metrics
 from offboard.model import Params, disturbances, tension

@@ -12,7 +12,7 @@ import os
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, NoReturn, Sequence
+from typing import NoReturn, Sequence
 
 from offboard import app, console, preflight, simulation, sitl
 from offboard import mission as mission_mod
@@ -38,8 +38,8 @@ def _add_mission_options(p: argparse.ArgumentParser) -> None:
                    help="override one mission key, dotted (VALUE parsed as TOML, a bare word as a string)")
 
 
-def load_checked(path: str | None, overrides: list[str], strict: bool = False,
-                 echo: Callable[[str], None] | None = None) -> tuple[mission_mod.Mission, preflight.Report]:
+def load_checked(path: str | None, overrides: list[str],
+                 strict: bool = False) -> tuple[mission_mod.Mission, preflight.Report]:
     """Load and preflight a mission; raise BadInput on an error (or a warning when strict), print warnings."""
     m = mission_mod.load(path, overrides)
     report = preflight.check(m)
@@ -63,8 +63,10 @@ def _format_figures(m: mission_mod.Mission, report: preflight.Report) -> list[st
         ("u_bar = kp sigma_p + kd sigma_d (Remark 7.2)", f"{f['u_bar_m_s2']:.3f} m/s^2"),
         ("epsilon = inf ||g|| - (u_bar + d_hat_bound) (36)", f"{f['epsilon_m_s2']:.3f} m/s^2"),
         ("beta < kd / (1 + kd^2 / (4 kp))", f"{c.beta:.3f} < {f['beta_bound']:.3f}"),
-        ("true sup ||d|| (11) vs d_bound < d_hat_bound", f"{f['true_d_norm_m_s2']:.3f} vs {c.d_bound} < {c.d_hat_bound}"),
-        ("true sup ||D|| (11) vs D_bound < D_hat_bound", f"{f['true_D_norm_m_s2']:.3f} vs {c.D_bound} < {c.D_hat_bound}"),
+        ("true sup ||d|| (11) vs d_bound < d_hat_bound",
+         f"{f['true_d_norm_m_s2']:.3f} vs {c.d_bound} < {c.d_hat_bound}"),
+        ("true sup ||D|| (11) vs D_bound < D_hat_bound",
+         f"{f['true_D_norm_m_s2']:.3f} vs {c.D_bound} < {c.D_hat_bound}"),
         ("initial state off the constraint (2)", f"{f['initial_constraint_error']:.2e}"),
     ]
     width = max(len(k) for k, _ in rows)

@@ -271,7 +271,8 @@ def samples_from_columns(columns: Columns) -> FlightSamples:
         link = LinkSamples(np.array(sent, dtype=float), np.array(gaps, dtype=float),
                            np.array(periods, dtype=float), tuple(reasons))
     return FlightSamples(
-        t_s=t, load_position_m=np.array(columns.p, dtype=float), desired_position_m=np.array(columns.p_star, dtype=float),
+        t_s=t, load_position_m=np.array(columns.p, dtype=float),
+        desired_position_m=np.array(columns.p_star, dtype=float),
         estimates_final=np.array(columns.xi_last, dtype=float), tension_n=tension, slack=slack,
         d_true=None if columns.d_true is None else np.array(columns.d_true, dtype=float),
         D_true=None if columns.D_true is None else np.array(columns.D_true, dtype=float), link=link)

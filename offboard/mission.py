@@ -103,7 +103,8 @@ class Dryden:
 
 @dataclass(frozen=True)
 class Wind:
-    model: str = key("constant", one_of("constant", "sinusoidal", "dryden"), "constant forces, the paper's turning winds, or turbulence")
+    model: str = key("constant", one_of("constant", "sinusoidal", "dryden"),
+                     "constant forces, the paper's turning winds, or turbulence")
     vehicle_force_n: Vec3 = key((0.0, 0.0, 0.0), finite, "W, or its mean")
     load_force_n: Vec3 = key((0.0, 0.0, 0.0), finite, "w, or its mean")
     seed: int = key(0, non_negative, "seed of stochastic models")

@@ -99,7 +99,8 @@ def _controller_constants(m: mission_mod.Mission, feas: Feasibility, report: Rep
         margin_16c_m_s2=feas.margin_16c(c.d_bound),
     )
     if epsilon <= 0:
-        report.errors.append(Finding("controller.d_hat_bound", f"epsilon of (36) = inf ||g(t)|| - (u_bar + d_hat_bound) "
+        report.errors.append(Finding("controller.d_hat_bound",
+                                     f"epsilon of (36) = inf ||g(t)|| - (u_bar + d_hat_bound) "
                                      f"= {feas.inf_gravity_m_s2:.3f} - ({u_bar:.3f} + {c.d_hat_bound:.3f}) = "
                                      f"{epsilon:.3f} <= 0: the thrust direction n_cl (38a) is undefined"))
     if c.beta >= beta_bound:
@@ -120,10 +121,12 @@ def _winds(m: mission_mod.Mission, params: Params, t0: float, t1: float, report:
         report.figures.update(d_true=d[0].tolist(), D_true=D[0].tolist())
     c = m.controller
     if sup_d > c.d_bound:
-        report.warnings.append(Finding("controller.d_bound", f"the simulated wind gives ||d|| = {sup_d:.3f} m/s^2 above "
+        report.warnings.append(Finding("controller.d_bound",
+                                       f"the simulated wind gives ||d|| = {sup_d:.3f} m/s^2 above "
                                        f"d_bound = {c.d_bound} (11)"))
     if sup_D > c.D_bound:
-        report.warnings.append(Finding("controller.D_bound", f"the simulated winds give ||D|| = {sup_D:.3f} m/s^2 above "
+        report.warnings.append(Finding("controller.D_bound",
+                                       f"the simulated winds give ||D|| = {sup_D:.3f} m/s^2 above "
                                        f"D_bound = {c.D_bound} (11)"))
     if m.wind.model != "constant":
         report.warnings.append(Finding("wind.model", f"{m.wind.model!r} winds vary in time; the law assumes constant "

@@ -328,7 +328,8 @@ def summary(data: FlightData, png: str | Path, eq: tuple[Array, Array] | str | N
         return _save(fig, Path(png), dpi=100)
 
 
-def review(log_path: str | Path, plots_dir: str | Path | None = None, metrics_out: str | Path | None = None) -> dict[str, Any]:
+def review(log_path: str | Path, plots_dir: str | Path | None = None,
+           metrics_out: str | Path | None = None) -> dict[str, Any]:
     """The contract's metrics recomputed from a flight log's states; figures into plots_dir, metrics as JSON
     into metrics_out (when given)."""
     data = load(log_path)

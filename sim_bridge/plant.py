@@ -235,11 +235,11 @@ class Plant:
 
     ``step(dt, force, w, W)`` holds the commanded force and both winds for dt seconds. Taut steps use one
     VODE solve (scipy's ``ode('vode')``, Adams, re-initialised per step; in scipy 1.17 the ``dopri5``
-    wrapper keeps a Python reference and ``lsoda`` native memory at every call, so a long run grows) followed
-    by the projection onto the constraint; a step near a transition (tension below ``EVENT_GUARD_FRACTION`` of the load's weight at
-    either end, or slack) is re-integrated with ``solve_ivp`` and terminal events (tension = 0 going down;
-    |P - p| = l going up) or, slack without a lag, in closed form; transitions are located to the solver's
-    tolerance.
+    wrapper keeps a Python reference and ``lsoda`` native memory at every call, so a long run grows)
+    followed by the projection onto the constraint; a step near a transition (tension below
+    ``EVENT_GUARD_FRACTION`` of the load's weight at either end, or slack) is re-integrated with
+    ``solve_ivp`` and terminal events (tension = 0 going down; |P - p| = l going up) or, slack without a lag,
+    in closed form; transitions are located to the solver's tolerance.
     """
 
     def __init__(self, params: PlantParams) -> None:

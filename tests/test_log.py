@@ -110,7 +110,8 @@ def node_reader(pytestconfig: pytest.Config) -> Path:
         done = subprocess.run([str(node), str(npm), "install", "--prefix", str(cache), "--no-audit", "--no-fund",
                                "--no-save", "@mcap/core@2"], capture_output=True, text=True, timeout=300)
         if done.returncode != 0:
-            pytest.fail(f"npm could not install @mcap/core into {cache} (exit {done.returncode}):\n{done.stderr[-2000:]}")
+            pytest.fail(f"npm could not install @mcap/core into {cache} (exit {done.returncode}):\n"
+                        f"{done.stderr[-2000:]}")
     script = cache / "read_mcap.js"
     script.write_text(NODE_READER, encoding="utf-8")
     return script
@@ -140,7 +141,8 @@ def official(path: Path) -> dict[str, Any]:
             "topics": {c.topic: (c.message_encoding, summary.schemas[c.schema_id].name,
                                  summary.schemas[c.schema_id].encoding) for c in summary.channels.values()},
             "counts": dict(counts),
-            "statistics": {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()},
+            "statistics": {summary.channels[cid].topic: n
+                           for cid, n in summary.statistics.channel_message_counts.items()},
             "chunks": len(summary.chunk_indexes),
             "metadata": {m.name: dict(m.metadata) for m in reader.iter_metadata()},
             "schemas": {s.name: json.loads(s.data) for s in summary.schemas.values()},

@@ -37,7 +37,8 @@ def independent_samples(samples: list[LogSample]) -> FlightSamples:
     if samples[0].link is not None:
         link = LinkSamples(np.array([s.link.setpoints_sent for s in samples], dtype=float),
                            np.array([s.link.telemetry_gaps for s in samples], dtype=float),
-                           np.array([np.nan if s.link.loop_period_s is None else s.link.loop_period_s for s in samples]),
+                           np.array([np.nan if s.link.loop_period_s is None else s.link.loop_period_s
+                                     for s in samples]),
                            tuple(s.link.failsafe for s in samples))
     known = samples[0].tension_true is not None
     return FlightSamples(

@@ -81,6 +81,7 @@ def test_rotations_are_positive():
 def test_from_mission_builds_each_kind():
     m = mission.load("missions/paper/baseline.toml")
     assert isinstance(from_mission(m.trajectory), Lemniscate)
-    m = mission.load("missions/paper/baseline.toml", ["trajectory.kind=waypoints", "trajectory.points_m=[[0,0,0],[1,1,1]]",
+    m = mission.load("missions/paper/baseline.toml", ["trajectory.kind=waypoints",
+                                                       "trajectory.points_m=[[0,0,0],[1,1,1]]",
                                                        "trajectory.times_s=[0, 5]"])
     assert isinstance(from_mission(m.trajectory), Waypoints)
