@@ -292,3 +292,36 @@ def test_slungload_sitl_alone_speaks_px4_to_a_listening_peer(tmp_path):
             bridge.send_signal(signal.SIGINT)
             out, _ = bridge.communicate(timeout=30)
     assert bridge.returncode == 0 and json.loads(out.splitlines()[-1])["sitl"] == "done"
+
+
+def test_kill_9_of_the_flying_app_leaves_a_log_that_recovers(tmp_path):
+    """kill -9 of `slungload fly` mid-flight: every complete chunk streams, and `review --recover` makes an
+    indexed file the official reader opens."""
+    from mcap.reader import make_reader
+
+    log = tmp_path / "crash.mcap"
+    app = subprocess.Popen([*SLUNGLOAD, "fly", str(BASELINE), "--duration", "60", "--quiet", "--log", str(log)],
+                           cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    bridge = None
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (log.exists() and log.stat().st_size > 100_000):
+            time.sleep(0.2)
+        bridge = _child_bridge(app.pid)
+        app.send_signal(signal.SIGKILL)
+        app.wait(30)
+    finally:
+        if app.poll() is None:
+            app.kill()
+        if bridge is not None:
+            os.kill(bridge, signal.SIGTERM)  # the orphaned bridge would end by itself once it sees its parent gone
+    found = read_stream(log)
+    assert not found.complete
+    t = np.array([json.loads(m.data)["t"] for m in found.messages if found.channels[m.channel_id].topic == "/state"])
+    assert t.size > 100 and np.allclose(np.diff(t), 0.004)  # every period up to the last complete chunk
+    out = run_cli("review", str(log), "--recover", "fixed.mcap", "--metrics", "r.json", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    with open(tmp_path / "fixed.mcap", "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.statistics.message_count == len(found.messages)
+    assert json.loads((tmp_path / "r.json").read_text())["duration_s"] == pytest.approx(t[-1])

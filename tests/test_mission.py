@@ -175,3 +175,17 @@ def test_every_mission_key_is_in_the_readme_reference():
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     missing = [name for name, _, doc in mission.describe() if f"`{name}`" not in readme or not doc]
     assert not missing, f"undocumented mission keys (run tools/mission_reference.py): {missing}"
+
+
+@pytest.mark.parametrize("command", ["check", "sim", "fly"])
+@pytest.mark.parametrize("override, key", [
+    ("wind.load_force_n=[0, 0, 3.924]", "wind.load_force_n"),
+    ("initial.vehicle_position_m=[7, 7, 8.0]", "initial.vehicle_position_m"),
+    ("controller.d_hat_bound=8.5", "controller.d_hat_bound"),
+])
+def test_every_command_refuses_an_impossible_mission(command, override, key, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "offboard.cli", command, str(BASELINE.resolve()), "--set", override],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and key in lines[0] and "Traceback" not in out.stderr
+    assert not (tmp_path / "flights").exists()  # nothing flew, nothing was logged
