@@ -514,8 +514,8 @@ class FlightLog:
         cols.p_star.append(jet[0])
         cols.xi_last, cols.d_true, cols.D_true = xi, d_true, D_true
         self._record_optional(sample, t, ns)
-        if t >= self._next_viz:
-            self._next_viz = t + self._viz_period_s
+        if t >= self._next_viz - 1e-9:  # a grid of flight time (rounding would otherwise skip records)
+            self._next_viz = max(self._next_viz, t) + self._viz_period_s
             self._record_scene(t, ns, z, jet[0])
         self._last_t = t
         self._maybe_finish_chunk(t)
@@ -556,8 +556,8 @@ class FlightLog:
                                   _sphere(p_star, 0.08, (0.1, 0.75, 0.3, 0.8))],
                          lines=[_line([z[3:6], z[0:3]], 0.02, (0.15, 0.15, 0.15, 1.0))])
         self._put("/scene", ns, {"deletions": [], "entities": [bodies]})
-        if self._path_points is not None and t >= self._next_path:
-            self._next_path = t + PATH_PERIOD_S
+        if self._path_points is not None and t >= self._next_path - 1e-9:
+            self._next_path = max(self._next_path, t) + PATH_PERIOD_S
             path = _entity(stamp, "desired_path", lines=[_line(self._path_points, 0.015, (0.1, 0.75, 0.3, 0.6))])
             self._put("/scene", ns, {"deletions": [], "entities": [path]})
 
