@@ -103,10 +103,18 @@ def cmd_review(args: argparse.Namespace) -> int:
     from offboard import review
     from offboard.log import LogError, recover
 
-    path = Path(args.log)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such log file")
+    paths = [Path(args.log), *map(Path, args.more)]
+    for path in paths:
+        if not path.is_file():
+            raise BadInput(f"{path}: no such log file")
+    if len(paths) > 1 and (args.metrics or args.recover or not args.plots):
+        raise BadInput("several logs are overlaid (a sweep): give --plots DIR, and no --metrics or --recover")
     try:
+        if len(paths) > 1:
+            for figure in review.review_overlay(paths, args.plots):
+                print(f"  figure: {figure}")
+            return EXIT_OK
+        path = paths[0]
         if args.recover:
             found = recover(path, args.recover)
             state = "complete" if found.complete else "truncated: every complete chunk kept"
@@ -201,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_sitl)
     p = sub.add_parser("review", help="recompute the metrics from a flight log and draw the review figures")
     p.add_argument("log", metavar="LOG.mcap", help="flight log written by sim or fly")
+    p.add_argument("more", nargs="*", metavar="LOG2.mcap", help="more logs: overlay them all (a sweep)")
     p.add_argument("--plots", metavar="DIR", help="write the PNG figures into this directory")
     p.add_argument("--metrics", metavar="OUT.json", help="write the recomputed metrics as JSON")
     p.add_argument("--recover", metavar="FIXED.mcap", help="first rewrite a truncated log (after a crash) as an "

@@ -53,3 +53,15 @@ def test_divergence_ends_with_exit_3_and_the_metrics_so_far(tmp_path):
 def test_bad_rate_is_bad_input(tmp_path):
     out = sim(str(BASELINE), "--rate", "0", cwd=tmp_path)
     assert out.returncode == 2 and "--rate" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_review_overlays_a_sweep(tmp_path):
+    """Fig. 7i-like overlay: two excitation periods reviewed together."""
+    for period in (12, 6):
+        mission = ROOT / "missions" / "paper" / f"excitation_{period}s.toml"
+        assert sim(str(mission), "--duration", "5", "--quiet", "--log", f"p{period}.mcap", cwd=tmp_path).returncode == 0
+    out = subprocess.run([sys.executable, "-m", "offboard.cli", "review", "p12.mcap", "p6.mcap", "--plots", "ov"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert {p.name for p in (tmp_path / "ov").glob("*.png")} == {"overlay_error.png", "overlay_estimates.png"}
+    assert all((tmp_path / "ov" / name).stat().st_size > 20_000 for name in ("overlay_error.png",))
