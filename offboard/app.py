@@ -382,10 +382,14 @@ def result_name(result: int) -> str:
 async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, log_path: Path,
               lockstep: bool = False, sitl: bool = False, quiet: bool = False,
               opened: link.Link | None = None) -> FlightResult:
-    """Fly a validated mission against the autopilot at url; always writes the log and the metrics."""
+    """Fly a validated mission against the autopilot at url; always writes the log and the metrics, and the
+    raw MAVLink stream beside the log as a .tlog."""
     vehicle_link = opened or await link.Link.open(url, m.link.system_id, m.link.component_id)
     load_link = await link.Link.open(load_url, m.link.system_id, m.link.component_id) if load_url else None
     log = FlightLog.open(log_path, m.table, output=m.vehicle.output, desired_path_m=desired_path(m))
+    tlog = link.Tlog(log_path.with_suffix(".tlog"))
+    for channel in filter(None, (vehicle_link, load_link)):
+        channel.recorder = tlog.write
     exit_code, failsafe = 0, None
     try:
         flight = Flight(m, vehicle_link, load_link, log, lockstep=lockstep, sitl=sitl, quiet=quiet)
@@ -410,6 +414,7 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
         log.write_metrics(metrics)
     finally:
         log.close()
+        tlog.close()
         for channel in filter(None, (vehicle_link, load_link)):
             channel.close()
     return FlightResult(metrics, failsafe, exit_code, log_path)

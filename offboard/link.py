@@ -28,8 +28,10 @@ import math
 import queue
 import struct
 import threading
+import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -417,6 +419,23 @@ class Endpoint:
         raise LinkError(f"bad link URL {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT or DEVICE:BAUD")
 
 
+class Tlog:
+    """The raw MAVLink stream as a telemetry log (.tlog), for MAVLink tools (pymavlink's mavlogdump, MAVExplorer,
+    QGroundControl): each frame, in or out, preceded by its wall-clock time in microseconds since the Unix
+    epoch as a big-endian uint64. Use ``link.recorder = tlog.write``."""
+
+    _stamp = struct.Struct(">Q")
+
+    def __init__(self, path: str | Path) -> None:
+        self._file = open(path, "wb")
+
+    def write(self, frame: bytes) -> None:
+        self._file.write(self._stamp.pack(time.time_ns() // 1000) + frame)
+
+    def close(self) -> None:
+        self._file.close()
+
+
 @dataclass
 class LinkStats:
     """Counters: messages received and sent, datagrams received, frames dropped as unparsable, messages lost
@@ -496,6 +515,7 @@ class Link:
         self._transport: asyncio.DatagramTransport | None = None
         self._serial: _Serial | None = None
         self._callbacks: list[Callback] = []
+        self.recorder: Callable[[bytes], None] | None = None  # every frame in and out, e.g. Tlog.write
         self._closed = False
 
     @property
@@ -545,6 +565,8 @@ class Link:
                 self.stats.drops += 1
                 continue
             self.stats.rx += 1
+            if self.recorder is not None:
+                self.recorder(bytes(msg.get_msgbuf()))
             for callback in list(self._callbacks):
                 try:
                     callback(msg)
@@ -599,6 +621,8 @@ class Link:
         if self._closed:
             raise LinkError("the link is closed")
         data = self.codec.frame(msg)
+        if self.recorder is not None:
+            self.recorder(data)
         if self._serial is not None:
             self._serial.outgoing.put(data)
         elif self._transport is not None and self.peer is not None:

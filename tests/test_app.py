@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
 from offboard import link, preflight
@@ -73,6 +74,13 @@ def test_fly_with_no_mission_flies_the_embedded_default(tmp_path):
     metrics = json.loads((tmp_path / "m.json").read_text())
     assert metrics["duration_s"] == pytest.approx(2.0) and metrics["failsafe"] is None
     assert "final load error" in out.stdout
+    # the raw MAVLink stream beside the log, as a .tlog pymavlink reads
+    tlog = mavutil.mavlink_connection(str(logs[0].with_suffix(".tlog")), dialect="common")
+    seen = set()
+    while (msg := tlog.recv_match()) is not None:
+        seen.add((msg.get_type(), msg.get_srcComponent()))
+    tlog.close()
+    assert {("SET_ATTITUDE_TARGET", 191), ("ODOMETRY", 25), ("LOCAL_POSITION_NED", 1), ("COMMAND_ACK", 1)} <= seen
 
 
 def test_acceleration_output_flies_too(tmp_path):
