@@ -333,3 +333,21 @@ def test_kill_9_of_the_flying_app_leaves_a_log_that_recovers(tmp_path):
         summary = make_reader(stream).get_summary()
     assert summary is not None and summary.statistics.message_count == len(found.messages)
     assert json.loads((tmp_path / "r.json").read_text())["duration_s"] == pytest.approx(t[-1])
+
+
+def test_ctrl_c_in_flight_holds_and_keeps_a_complete_log(tmp_path):
+    log = tmp_path / "int.mcap"
+    app = subprocess.Popen([*SLUNGLOAD, "fly", str(BASELINE), "--duration", "60", "--quiet", "--log", str(log)],
+                           cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (log.exists() and log.stat().st_size > 100_000):
+        time.sleep(0.2)
+    bridge = _child_bridge(app.pid)
+    app.send_signal(signal.SIGINT)
+    _, err = app.communicate(timeout=60)
+    assert app.returncode == 1 and "interrupted" in err and "Traceback" not in err
+    found = read_stream(log)
+    assert found.complete
+    events = [json.loads(m.data)["message"] for m in found.messages if found.channels[m.channel_id].topic == "/log"]
+    assert events[-1] == "interrupted: HOLD sent"
+    assert bridge is not None and not Path(f"/proc/{bridge}").exists()  # the bridge was stopped with the app
