@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard import frames, link
+from offboard import frames, link, preflight, trajectory
 from offboard.link import MAV, Codec
 from offboard.mission import Mission
 from sim_bridge import wind as wind_mod
@@ -83,21 +83,6 @@ NAN21 = [math.nan] + [0.0] * 20   # covariance unknown
 ODOMETRY = MAV.MAVLink_odometry_message
 # frame_id LOCAL_NED, child_frame_id BODY_FRD, reset_counter, estimator_type, quality (in wire order)
 ODOMETRY_TAIL = (MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
-
-
-def _initial_state(mission: Mission) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(p, P, v, V) at t = 0, ENU: the mission's [initial], its defaults from the trajectory (p_*(0))."""
-    init = mission.initial
-    if init.load_position_m is None or init.load_velocity_m_s is None:
-        from offboard import trajectory
-
-        jet = trajectory.from_mission(mission.trajectory).jet(0.0, order=1)
-    p = np.array(init.load_position_m if init.load_position_m is not None else jet[0], dtype=float)
-    v = np.array(init.load_velocity_m_s if init.load_velocity_m_s is not None else jet[1], dtype=float)
-    P = np.array(init.vehicle_position_m, dtype=float) if init.vehicle_position_m is not None \
-        else p + np.array([0.0, 0.0, mission.load.cable_length_m])
-    V = np.array(init.vehicle_velocity_m_s, dtype=float) if init.vehicle_velocity_m_s is not None else v.copy()
-    return p, P, v, V
 
 
 def _matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -170,7 +155,8 @@ class Autopilot:
         self.load_codec = Codec(ap.system_id, ap.load_component_id)
         self.plant = Plant(PlantParams.from_mission(mission))
         self.wind = wind_mod.from_mission(mission)
-        p, P, v, V = _initial_state(mission)
+        z0 = preflight.initial_state(mission, trajectory.from_mission(mission.trajectory))
+        p, P, v, V = z0[0:3], z0[3:6], z0[6:9], z0[9:12]
         self.plant.reset(p, P, v, V)
         self.home_ned = frames.enu_to_ned(P)
         self.yaw_ned = frames.yaw_enu_to_ned(math.radians(mission.vehicle.yaw_deg))
