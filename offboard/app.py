@@ -30,7 +30,6 @@ warning in the log and on the terminal, not a failsafe.
 from __future__ import annotations
 
 import asyncio
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -46,12 +45,11 @@ from offboard.closed_loop import domain_reason
 from offboard.control.controller import Controller
 from offboard.flatness import equilibrium
 from offboard.frames import enu_to_ned
-from offboard.log import FlightLog, LinkHealth, LogSample
-from offboard.metrics import compute_metrics
+from offboard.log import FAILSAFE_PREFIX, FlightLog, LinkHealth, LogError, LogSample
+from offboard.metrics import MetricsError, compute_metrics
 from offboard.model import Params, disturbances, tension
-from offboard.review import FAILSAFE_PREFIX
-from offboard.simulation import desired_path
 from offboard.trajectory import from_mission as trajectory_from_mission
+from offboard.trajectory import path_points
 
 PRESTREAM_S = 0.5
 LAND_TIMEOUT_S = 120.0
@@ -386,7 +384,8 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
     raw MAVLink stream beside the log as a .tlog."""
     vehicle_link = opened or await link.Link.open(url, m.link.system_id, m.link.component_id)
     load_link = await link.Link.open(load_url, m.link.system_id, m.link.component_id) if load_url else None
-    log = FlightLog.open(log_path, m.table, output=m.vehicle.output, desired_path_m=desired_path(m))
+    path = path_points(trajectory_from_mission(m.trajectory), m.sim.duration_s)
+    log = FlightLog.open(log_path, m.table, output=m.vehicle.output, desired_path_m=path)
     tlog = link.Tlog(log_path.with_suffix(".tlog"))
     for channel in filter(None, (vehicle_link, load_link)):
         channel.recorder = tlog.write
@@ -423,11 +422,9 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
 def _metrics(log: FlightLog, failsafe: str | None) -> dict[str, Any]:
     try:
         metrics = compute_metrics(log.flight_samples(), wall_s=log.wall_s)
-    except Exception:  # no record at t >= 0: nothing flew
+    except (LogError, MetricsError):  # no record at t >= 0: nothing flew
         metrics = {"duration_s": 0.0}
     metrics["failsafe"] = metrics.get("failsafe") or failsafe
     for key in ("setpoints_sent", "setpoint_rate_hz", "loop_period_p99_ms", "telemetry_gaps"):
         metrics.setdefault(key, None)
-    if metrics.get("wall_s") is not None and not math.isfinite(metrics["wall_s"]):
-        metrics["wall_s"] = None
     return metrics

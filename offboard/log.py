@@ -71,6 +71,8 @@ Array = NDArray[np.float64]
 
 LOG_FORMAT_VERSION = "1"
 XI_LAYOUT = "d_T[0:3], D_T[3:6], d_tau[6:9], D_tau[9:12]"
+# A /log event "failsafe: REASON" carries the reason a flight was aborted (review reads it back).
+FAILSAFE_PREFIX = "failsafe: "
 LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 DEFAULT_CHUNK_SIZE = 64 * 1024
 DEFAULT_CHUNK_PERIOD_S = 0.5

@@ -112,8 +112,7 @@ def _controller_constants(m: mission_mod.Mission, feas: Feasibility, report: Rep
                                          f"{getattr(c, bound)} (projection radii, Definition 2)"))
 
 
-def _winds(m: mission_mod.Mission, params: Params, t0: float, t1: float, report: Report) -> None:
-    w, W = wind_samples(m, t0, t1)
+def _winds(m: mission_mod.Mission, params: Params, w: Array, W: Array, report: Report) -> None:
     d, D = disturbances(params, w, W)
     sup_d, sup_D = float(np.linalg.norm(d, axis=-1).max()), float(np.linalg.norm(D, axis=-1).max())
     report.figures.update(true_d_norm_m_s2=sup_d, true_D_norm_m_s2=sup_D)
@@ -153,7 +152,7 @@ def check(m: mission_mod.Mission) -> Report:
         report.errors.append(Finding("initial.vehicle_velocity_m_s", f"<P - p, V - v>/l = {off[1]:.3g} m/s: the "
                                      "cable would stretch (constraint (2), second component)"))
     t0, t1 = 0.0, m.sim.duration_s
-    w, _ = wind_samples(m, t0, t1)
+    w, W = wind_samples(m, t0, t1)
     if any(is_buoyant(params, wi, atol=1e-6) for wi in w):
         report.errors.append(Finding("wind.load_force_n", f"the load is buoyant: the wind on it cancels its weight "
                                      f"m g e3 = {params.m * params.g:.4f} N (Remark 3.1)"))
@@ -163,7 +162,7 @@ def check(m: mission_mod.Mission) -> Report:
     if feas.inf_load_force_n <= 1e-9:
         report.errors.append(Finding("trajectory.kind", "the trajectory fails (6a): m p'' + m g e3 - w vanishes"))
     _controller_constants(m, feas, report)
-    _winds(m, params, t0, t1, report)
+    _winds(m, params, w, W, report)
     if not m.controller.estimators:
         report.warnings.append(Finding("controller.estimators", "the four estimators are off: the law cannot remove "
                                        "the winds (ablation)"))

@@ -38,7 +38,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from offboard.log import LogError, Columns, iter_topic, read_stream, samples_from_columns  # noqa: E402
+from offboard.log import FAILSAFE_PREFIX, Columns, LogError, iter_topic, read_stream, samples_from_columns  # noqa: E402
 from offboard.metrics import compute_metrics  # noqa: E402
 
 Array = NDArray[np.float64]
@@ -74,9 +74,6 @@ class FlightData:
     name: str
     complete: bool
     failsafe: str | None = None
-
-
-FAILSAFE_PREFIX = "failsafe: "
 
 
 def _by_time(rows: list[dict[str, Any]]) -> dict[float, dict[str, Any]]:

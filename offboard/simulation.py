@@ -19,7 +19,7 @@ from offboard.control.controller import Controller
 from offboard.log import FlightLog, LogSample
 from offboard.metrics import FlightSamples, compute_metrics
 from offboard.trajectory import from_mission as trajectory_from_mission
-from offboard.trajectory import horizon
+from offboard.trajectory import path_points
 
 
 @dataclass(frozen=True)
@@ -29,13 +29,6 @@ class SimOutcome:
     metrics: dict[str, Any]
     failsafe: str | None
     log_path: Path | None
-
-
-def desired_path(m: mission_mod.Mission, points: int = 400) -> np.ndarray:
-    """Points of the desired load path over its horizon, for the log's 3-D scene."""
-    traj = trajectory_from_mission(m.trajectory)
-    t0, t1 = horizon(traj, m.sim.duration_s)
-    return traj.jet(np.linspace(t0, t1, points), 0)[0]
 
 
 def _samples(result: closed_loop.ClosedLoopResult) -> FlightSamples:
@@ -51,10 +44,12 @@ def _slack(result: closed_loop.ClosedLoopResult) -> np.ndarray:
 
 def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoopResult, failsafe: str | None,
                rate_hz: float | None) -> dict[str, Any]:
-    jets = trajectory_from_mission(m.trajectory).jet(result.t_s, 4)
+    traj = trajectory_from_mission(m.trajectory)
+    jets = traj.jet(result.t_s, 4)
     slack = _slack(result)
     ctrl = Controller.from_mission(m) if result.d_true is not None else None
-    with FlightLog.open(path, m.table, output=m.vehicle.output, desired_path_m=desired_path(m)) as log:
+    scene_path = path_points(traj, m.sim.duration_s)
+    with FlightLog.open(path, m.table, output=m.vehicle.output, desired_path_m=scene_path) as log:
         mode = f"sampled at {rate_hz:g} Hz" if rate_hz else "continuous-time law"
         log.event(0.0, "info", f"sim {m.name}: offline closed loop, {mode}")
         for k, t in enumerate(result.t_s):

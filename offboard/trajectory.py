@@ -178,6 +178,12 @@ def from_mission(cfg: mission_mod.Trajectory) -> Trajectory:
     return Waypoints(cfg.points_m, cfg.times_s)
 
 
+def path_points(traj: Trajectory, duration_s: float, points: int = 400) -> Array:
+    """Points of the desired path over its horizon (ENU, m), e.g. to draw it in a log's 3-D scene."""
+    t0, t1 = horizon(traj, duration_s)
+    return traj.jet(np.linspace(t0, t1, points), 0)[0]
+
+
 def horizon(traj: Trajectory, duration_s: float) -> tuple[float, float]:
     """The time interval over which inf/sup over t of a trajectory's quantities are taken: one period of a
     periodic trajectory (the whole real line repeats it), else the flight [0, duration] plus the waypoints."""
