@@ -1,7 +1,9 @@
 """The ``slungload`` command.
 
-Exit codes (CONTRACT.md): 0 success, 2 bad input (one line on stderr naming the file, the key and why),
-3 a flight aborted by a failsafe (log and metrics still written), 1 anything else.
+Exit codes (docs/interface.md): 0 success, 2 bad input (one line on stderr naming the file, the key and why),
+3 a flight aborted by a failsafe (log and metrics still written), 1 anything else. Every error the project raises
+derives from :class:`offboard.kernel.errors.SlungloadError` and carries its exit code; :func:`main` is the one
+place that turns them into a line on stderr and that code.
 """
 
 from __future__ import annotations
@@ -14,15 +16,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import NoReturn, Sequence
 
-from offboard import app, console, preflight, simulation, sitl
-from offboard import mission as mission_mod
-from offboard.link import LinkError
-
-EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_FAILSAFE = 0, 1, 2, 3
-
-
-class BadInput(Exception):
-    """Input that the command refuses: one line for the user, exit 2."""
+from offboard import console, preflight
+from offboard.kernel import mission as mission_mod
+from offboard.kernel.errors import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_FAILSAFE, EXIT_OK, BadInput, SlungloadError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -42,7 +38,12 @@ def load_checked(path: str | None, overrides: list[str],
                  strict: bool = False) -> tuple[mission_mod.Mission, preflight.Report]:
     """Load and preflight a mission; raise BadInput on an error (or a warning when strict), print warnings."""
     m = mission_mod.load(path, overrides)
-    report = preflight.check(m)
+    winds = None
+    if m.wind.model != "constant":  # sample the simulated world's time-varying winds
+        from offboard.sim.world import wind_samples
+
+        winds = wind_samples(m)
+    report = preflight.check(m, winds)
     if report.errors:
         first = report.errors[0]
         raise BadInput(f"{m.source}: {first.key}: {first.reason}")
@@ -87,6 +88,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     m, _ = load_checked(args.mission, overrides)
     if args.rate is not None and not args.rate > 0:
         raise BadInput(f"--rate: must be > 0 Hz, got {args.rate}")
+    from offboard.sim import command as simulation
+
     outcome = simulation.run(m, rate_hz=args.rate, log_path=args.log, quiet=args.quiet)
     console.write_metrics(args.metrics, outcome.metrics)
     if not args.quiet:
@@ -101,7 +104,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_review(args: argparse.Namespace) -> int:
     from offboard import review
-    from offboard.log import LogError, recover
+    from offboard.log.reader import recover
+    from offboard.log.schema import LogError
 
     paths = [Path(args.log), *map(Path, args.more)]
     for path in paths:
@@ -136,6 +140,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
         raise BadInput("--connect flies a real autopilot: --sitl, --lockstep and --realtime do not apply")
     if args.load_connect and not args.connect:
         raise BadInput("--load-connect needs --connect")
+    from offboard.fly import app, sitl
+
     log_path = Path(args.log) if args.log else default_log_path(m)
     if args.connect:
         result = asyncio.run(app.fly(m, args.connect, load_url=args.load_connect, log_path=log_path,
@@ -144,13 +150,24 @@ def cmd_fly(args: argparse.Namespace) -> int:
         result = asyncio.run(sitl.fly_in_sitl(m, args.mission, overrides, lockstep=not args.realtime,
                                               log_path=log_path, quiet=args.quiet))
     console.write_metrics(args.metrics, result.metrics)
-    figure = sitl.summary_figure(log_path)
+    figure = summary_figure(log_path)
     if not args.quiet:
         console.summary(result.metrics)
         print(f"  log: {log_path}" + (f"\n  summary: {figure}" if figure else ""))
     if result.failsafe:
         print(f"{'aborted' if result.exit_code == EXIT_FAILSAFE else 'failed'}: {result.failsafe}", file=sys.stderr)
     return result.exit_code
+
+
+def summary_figure(log_path: Path) -> Path | None:
+    """The one-page review figure beside a flight log (None when the log has no flight in it)."""
+    from offboard import review
+    from offboard.log.schema import LogError
+
+    try:
+        return review.summary(review.load(log_path), log_path.with_suffix(".png"))
+    except (LogError, ValueError):
+        return None
 
 
 def default_log_path(m: mission_mod.Mission) -> Path:
@@ -161,7 +178,9 @@ def default_log_path(m: mission_mod.Mission) -> Path:
 
 def cmd_sitl(args: argparse.Namespace) -> int:
     m, _ = load_checked(args.mission, args.overrides)
-    return asyncio.run(sitl.serve_alone(m, args.listen, args.connect, args.lockstep))
+    from offboard.fly import sitl
+
+    return sitl.serve_alone(args.mission, args.overrides, args.listen, args.connect, args.lockstep)
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -223,9 +242,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args))
-    except (mission_mod.MissionError, BadInput, LinkError, sitl.SitlError) as exc:
+    except SlungloadError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return exc.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_ERROR

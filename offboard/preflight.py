@@ -10,6 +10,9 @@ Warnings (assumptions a mission may knowingly break; errors under ``check --stri
 - the simulated winds exceed the controller's bounds: sup ||d|| > d_bound or sup ||D|| > D_bound, with (d, D) of (11)
   from the plant's true parameters;
 - time-varying or turbulent winds (the law assumes constant winds), estimators off.
+
+The simulated winds are the mission's constant forces unless the caller samples a time-varying model (the
+models live with the simulated world, :func:`offboard.sim.world.wind_samples`; preflight stays free of it).
 """
 
 from __future__ import annotations
@@ -19,10 +22,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from offboard import mission as mission_mod
-from offboard.flatness import Feasibility, feasibility
-from offboard.model import E3, Params, constraint, disturbances, is_buoyant
-from offboard.trajectory import Trajectory, TrajectoryError, from_mission
+from offboard.kernel import mission as mission_mod
+from offboard.control import double_integrator
+from offboard.control.flatness import Feasibility, feasibility
+from offboard.kernel.model import Params, constraint, disturbances, is_buoyant
+from offboard.kernel.trajectory import TrajectoryError, from_mission
 
 Array = NDArray[np.float64]
 CONSTRAINT_TOL = 1e-6
@@ -49,50 +53,17 @@ class Report:
         return not self.errors and not (strict and self.warnings)
 
 
-def plant_params(m: mission_mod.Mission) -> Params:
-    """The true physical parameters of the simulated plant."""
-    return Params(m.vehicle.mass_kg, m.load.mass_kg, m.load.cable_length_m)
-
-
-def controller_params(m: mission_mod.Mission) -> Params:
-    """What the controller believes (controller.model), defaulting to the plant's values."""
-    belief = m.controller.model
-    return Params(
-        belief.vehicle_mass_kg or m.vehicle.mass_kg,
-        belief.load_mass_kg or m.load.mass_kg,
-        belief.cable_length_m or m.load.cable_length_m,
-    )
-
-
-def initial_state(m: mission_mod.Mission, traj: Trajectory) -> Array:
-    """z(0) = (p, P, v, V) from [initial], the defaults filled in: the load on p_*(0) moving with p_*'(0), the
-    vehicle above it by the cable length and moving with it."""
-    jet = traj.jet(0.0, 1)
-    p = np.asarray(m.initial.load_position_m if m.initial.load_position_m is not None else jet[0], dtype=float)
-    v = np.asarray(m.initial.load_velocity_m_s if m.initial.load_velocity_m_s is not None else jet[1], dtype=float)
-    P = np.asarray(m.initial.vehicle_position_m, dtype=float) if m.initial.vehicle_position_m is not None \
-        else p + m.load.cable_length_m * E3
-    V = np.asarray(m.initial.vehicle_velocity_m_s, dtype=float) if m.initial.vehicle_velocity_m_s is not None else v
-    return np.concatenate([p, P, v, V])
-
-
-def wind_samples(m: mission_mod.Mission, t0: float, t1: float, count: int = 2001) -> tuple[Array, Array]:
-    """The simulated winds (w on the load, W on the vehicle), N, sampled over [t0, t1]: shapes (count, 3)."""
-    if m.wind.model == "constant":
-        w = np.tile(np.asarray(m.wind.load_force_n, dtype=float), (count, 1))
-        W = np.tile(np.asarray(m.wind.vehicle_force_n, dtype=float), (count, 1))
-        return w, W
-    from sim_bridge.wind import from_mission as wind_from_mission
-
-    model = wind_from_mission(m)
-    pairs = [model.forces(t) for t in np.linspace(t0, t1, count)]
-    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+def constant_winds(m: mission_mod.Mission, count: int = 2) -> tuple[Array, Array]:
+    """The mission's constant winds (w on the load, W on the vehicle), N, as samples of shape (count, 3)."""
+    w = np.tile(np.asarray(m.wind.load_force_n, dtype=float), (count, 1))
+    W = np.tile(np.asarray(m.wind.vehicle_force_n, dtype=float), (count, 1))
+    return w, W
 
 
 def _controller_constants(m: mission_mod.Mission, feas: Feasibility, report: Report) -> None:
     c = m.controller
-    u_bar = c.kp * c.sigma_p + c.kd * c.sigma_d
-    beta_bound = c.kd / (1.0 + c.kd**2 / (4.0 * c.kp))
+    u_bar = double_integrator.u_bar(c.kp, c.sigma_p, c.kd, c.sigma_d)
+    beta_bound = double_integrator.beta_bound(c.kp, c.kd)
     epsilon = feas.inf_gravity_m_s2 - (u_bar + c.d_hat_bound)
     report.figures.update(
         u_bar_m_s2=u_bar, beta_bound=beta_bound, epsilon_m_s2=epsilon,
@@ -132,16 +103,20 @@ def _winds(m: mission_mod.Mission, params: Params, w: Array, W: Array, report: R
                                        "winds (Section III)"))
 
 
-def check(m: mission_mod.Mission) -> Report:
-    """Check a validated mission: feasibility, the controller's constants, the winds against the bounds."""
+def check(m: mission_mod.Mission, winds: tuple[Array, Array] | None = None) -> Report:
+    """Check a validated mission: feasibility, the controller's constants, the winds against the bounds.
+
+    ``winds``: the simulated winds (w, W) sampled over the flight, N, shapes (k, 3); default the mission's
+    constant forces (:func:`constant_winds`).
+    """
     report = Report()
-    params = plant_params(m)
+    params = mission_mod.plant_params(m)
     try:
         traj = from_mission(m.trajectory)
     except TrajectoryError as exc:
         report.errors.append(Finding("trajectory.points_m", str(exc)))
         return report
-    z0 = initial_state(m, traj)
+    z0 = mission_mod.initial_state(m, traj)
     off = np.abs(constraint(params, z0)) * np.array([params.l / 2, params.l / 2])
     report.figures["initial_constraint_error"] = float(off.max())
     if off[0] > CONSTRAINT_TOL:
@@ -151,8 +126,7 @@ def check(m: mission_mod.Mission) -> Report:
     elif off[1] > CONSTRAINT_TOL:
         report.errors.append(Finding("initial.vehicle_velocity_m_s", f"<P - p, V - v>/l = {off[1]:.3g} m/s: the "
                                      "cable would stretch (constraint (2), second component)"))
-    t0, t1 = 0.0, m.sim.duration_s
-    w, W = wind_samples(m, t0, t1)
+    w, W = constant_winds(m) if winds is None else winds
     if any(is_buoyant(params, wi, atol=1e-6) for wi in w):
         report.errors.append(Finding("wind.load_force_n", f"the load is buoyant: the wind on it cancels its weight "
                                      f"m g e3 = {params.m * params.g:.4f} N (Remark 3.1)"))

@@ -23,8 +23,6 @@ Figures (PNG, in ``plots_dir``):
 from __future__ import annotations
 
 import json
-import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -38,7 +36,8 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from offboard.log import FAILSAFE_PREFIX, Columns, LogError, iter_topic, read_stream, samples_from_columns  # noqa: E402
+from offboard.log.reader import FlightData, load  # noqa: E402
+from offboard.log.schema import samples_from_columns  # noqa: E402
 from offboard.metrics import compute_metrics  # noqa: E402
 
 Array = NDArray[np.float64]
@@ -46,90 +45,6 @@ AXES = ("x (East)", "y (North)", "z (Up)")
 AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
 STYLE = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
          "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 110, "savefig.dpi": 130}
-
-
-@dataclass(frozen=True)
-class FlightData:
-    """A log's channels as arrays over the /state records (N of them), for metrics and figures.
-
-    t (N,) s; z (N, 12) (p, P, v, V) ENU; jet (N, k+1, 3) the desired jet; u (N, 3) N, ENU; xi (N, 12) with
-    the layout (d_T, D_T, d_tau, D_tau); d_true, D_true (N, 3) NaN where unknown; tension_true,
-    tension_predicted (N,) N, NaN where unknown; slack (N,) bool; mission: the
-    mission table of the metadata, or None; name: the mission's name or the file's stem.
-    """
-
-    path: Path
-    columns: Columns
-    t: Array
-    z: Array
-    jet: Array
-    u: Array
-    xi: Array
-    d_true: Array
-    D_true: Array  # noqa: N815
-    tension_true: Array
-    tension_predicted: Array
-    slack: NDArray[np.bool_]
-    mission: dict[str, Any] | None
-    name: str
-    complete: bool
-    failsafe: str | None = None
-
-
-def _by_time(rows: list[dict[str, Any]]) -> dict[float, dict[str, Any]]:
-    return {row["t"]: row for row in rows}
-
-
-def _vec_or_nan(value: list[float] | None) -> list[float]:
-    return [math.nan] * 3 if value is None else [math.nan if x is None else x for x in value]
-
-
-def load(log_path: str | Path) -> FlightData:
-    """Read a flight log (complete or truncated: a streaming read of every complete chunk)."""
-    path = Path(log_path)
-    found = read_stream(path)
-    topic = {name: list(iter_topic(found.messages, found.channels, name))
-             for name in ("/state", "/desired", "/control", "/estimates", "/tension", "/link", "/log")}
-    states = sorted(topic["/state"], key=lambda row: row["t"])
-    if not states:
-        raise LogError(f"{path}: no /state message (not a slungload flight log, or nothing survived)")
-    desired, control, estimates = (_by_time(topic[n]) for n in ("/desired", "/control", "/estimates"))
-    tension, link = _by_time(topic["/tension"]), _by_time(topic["/link"])
-    whole = [row["t"] in desired and row["t"] in estimates for row in states]
-    kept = whole.index(False) if False in whole else len(whole)
-    if any(whole[kept:]):
-        raise LogError(f"{path}: /desired or /estimates lack records for some /state times")
-    states = states[:kept]  # a truncated log may end in half a record (if another tool rechunked it)
-    if not states:
-        raise LogError(f"{path}: no complete record")
-    t = [row["t"] for row in states]
-    last = estimates[t[-1]]
-    xi_last = [x for key in ("d_T", "D_T", "d_tau", "D_tau") for x in last[key]]
-    columns = Columns(
-        t=t, wall_s=[row["wall_s"] for row in states], p=[row["p"] for row in states],
-        p_star=[desired[tk]["p_star"] for tk in t], xi_last=[math.nan if x is None else x for x in xi_last],
-        d_true=last["d_true"], D_true=last["D_true"],
-        tension={tk: (row["true_n"], row["slack"]) for tk, row in tension.items()},
-        link={tk: row for tk, row in link.items()})
-    empty = {"true_n": None, "predicted_n": None, "slack": None}
-    mission = next((json.loads(m.metadata["json"]) for m in found.metadata if m.name == "mission"), None)
-    name = str(mission.get("name", path.stem)) if isinstance(mission, dict) else path.stem
-    num = lambda v: math.nan if v is None else v  # noqa: E731
-    return FlightData(
-        path=path, columns=columns, t=np.array(t, dtype=float),
-        z=np.array([[num(x) for x in row["p"] + row["P"] + row["v"] + row["V"]] for row in states], dtype=float),
-        jet=np.array([[[num(x) for x in r] for r in desired[tk]["jet"]] for tk in t], dtype=float),
-        u=np.array([_vec_or_nan(control.get(tk, {}).get("u_enu_n")) for tk in t], dtype=float),
-        xi=np.array([[num(x) for k in ("d_T", "D_T", "d_tau", "D_tau") for x in estimates[tk][k]] for tk in t],
-                    dtype=float),
-        d_true=np.array([_vec_or_nan(estimates[tk]["d_true"]) for tk in t], dtype=float),
-        D_true=np.array([_vec_or_nan(estimates[tk]["D_true"]) for tk in t], dtype=float),
-        tension_true=np.array([num(tension.get(tk, empty)["true_n"]) for tk in t], dtype=float),
-        tension_predicted=np.array([num(tension.get(tk, empty)["predicted_n"]) for tk in t], dtype=float),
-        slack=np.array([bool(tension.get(tk, empty)["slack"]) for tk in t]),
-        mission=mission if isinstance(mission, dict) else None, name=name, complete=found.complete,
-        failsafe=next((row["message"].removeprefix(FAILSAFE_PREFIX) for row in topic["/log"]
-                       if str(row.get("message", "")).startswith(FAILSAFE_PREFIX)), None))
 
 
 def metrics_of(data: FlightData) -> dict[str, Any]:
@@ -162,8 +77,10 @@ def equilibrium_of(data: FlightData) -> tuple[Array, Array] | str:
     if data.mission is None:
         return "no mission metadata in the log"
     try:
-        from offboard import flatness, mission as mission_mod, trajectory
-        from offboard.model import Params
+        from offboard.control import flatness
+        from offboard.kernel import mission as mission_mod
+        from offboard.kernel import trajectory
+        from offboard.kernel.model import Params
     except ImportError as exc:  # flatness is the lead's module; review still works without it
         return f"offboard.flatness unavailable ({exc})"
     try:

@@ -12,8 +12,9 @@ import argparse
 import json
 import sys
 
-from offboard.mission import MissionError, load
-from sim_bridge.server import BridgeError, print_ready, serve
+from offboard.kernel.errors import SlungloadError
+from offboard.kernel.mission import load
+from sim_bridge.server import print_ready, serve
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -34,9 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         mission = load(args.mission, args.set)
-    except MissionError as exc:
+    except SlungloadError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
     import asyncio
 
     ap = mission.autopilot
@@ -46,9 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = asyncio.run(serve(mission, args.listen, args.connect, args.lockstep, args.duration, ready,
                                     watch_parent=True))
-    except BridgeError as exc:
+    except SlungloadError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
     print(json.dumps(summary), flush=True)
     return 0
 

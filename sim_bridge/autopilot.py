@@ -51,13 +51,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard import frames, link, preflight, trajectory
-from offboard.link import MAV, Codec
-from offboard.mission import Mission
-from sim_bridge import wind as wind_mod
-from sim_bridge.plant import Plant, PlantParams
+from pymavlink.dialects.v20 import common as MAV
 
-G = 9.81
+from offboard.kernel import frames
+from offboard.kernel.mavlink import px4, setpoints
+from offboard.kernel.mavlink.codec import Codec
+from offboard.kernel.mission import Mission
+from offboard.kernel.model import GRAVITY_M_S2
+from sim_bridge.plant import Plant
+from sim_bridge.wind import WindModel
+
 HOLD_KP_1_S2 = 2.0      # hold controller: a = kp (P_ref - P) + kd (V_ref - V), on the vehicle
 HOLD_KD_1_S = 2.5
 LAND_SPEED_M_S = 0.5
@@ -65,10 +68,7 @@ STREAM_MIN_HZ = 2.0      # OFFBOARD needs setpoints at least this often (PX4)
 HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488000   # PX4 SITL's default home
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255            # "1.15.0, official release"
 
-MODE_OFFBOARD = (link.PX4_MAIN_OFFBOARD, 0)
-MODE_HOLD = (link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LOITER)
-MODE_LAND = (link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LAND)
-MODE_NAMES = {MODE_OFFBOARD: "OFFBOARD", MODE_HOLD: "HOLD", MODE_LAND: "LAND"}
+MODE_OFFBOARD, MODE_HOLD, MODE_LAND = px4.MODE_OFFBOARD, px4.MODE_HOLD, px4.MODE_LAND
 
 # Messages streamed by default: id -> default rate ("tel" = autopilot.telemetry_hz), per component kind.
 VEHICLE_STREAMS = {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "tel",
@@ -145,7 +145,8 @@ class Autopilot:
     Every method returns the frames to send (bytes, already packed from the right component).
     """
 
-    def __init__(self, mission: Mission) -> None:
+    def __init__(self, mission: Mission, plant: Plant, wind: WindModel) -> None:
+        """``plant`` at the mission's initial state (see :func:`sim_bridge.scenario.autopilot`), ``wind`` its winds."""
         ap = mission.autopilot
         self.mission = mission
         self.step_us = max(1, round(1e6 / ap.telemetry_hz))
@@ -153,14 +154,10 @@ class Autopilot:
         self.k = 0
         self.vehicle_codec = Codec(ap.system_id, ap.component_id)
         self.load_codec = Codec(ap.system_id, ap.load_component_id)
-        self.plant = Plant(PlantParams.from_mission(mission))
-        self.wind = wind_mod.from_mission(mission)
-        z0 = preflight.initial_state(mission, trajectory.from_mission(mission.trajectory))
-        p, P, v, V = z0[0:3], z0[3:6], z0[6:9], z0[9:12]
-        self.plant.reset(p, P, v, V)
-        self.home_ned = frames.enu_to_ned(P)
+        self.plant, self.wind = plant, wind
+        self.home_ned = frames.enu_to_ned(plant.vehicle_position_m)
         self.yaw_ned = frames.yaw_enu_to_ned(math.radians(mission.vehicle.yaw_deg))
-        self.q = link.level_attitude(mission.vehicle.yaw_deg)
+        self.q = setpoints.level_attitude(mission.vehicle.yaw_deg)
         self.rng = np.random.default_rng(mission.plant.noise_seed)
         self.armed = False
         self.mode = MODE_HOLD
@@ -203,7 +200,7 @@ class Autopilot:
 
     @property
     def mode_name(self) -> str:
-        return MODE_NAMES.get(self.mode, f"{self.mode[0]}/{self.mode[1]}")
+        return px4.mode_name(self.mode)
 
     @property
     def t0_boot_ms(self) -> int | None:
@@ -394,7 +391,7 @@ class Autopilot:
         if not all(map(math.isfinite, q)) or norm < 0.5:
             self._refuse("q", "attitude setpoint refused: bad quaternion")
             return
-        if msg.type_mask & link.THRUST_BODY_SET:
+        if msg.type_mask & px4.THRUST_BODY_SET:
             thrust_body = [float(v) for v in getattr(msg, "thrust_body", (0.0, 0.0, 0.0))]
         else:
             thrust_body = [0.0, 0.0, -float(msg.thrust)]
@@ -412,15 +409,15 @@ class Autopilot:
             return
         mask = msg.type_mask
         accel = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
-        if mask & link.FORCE_SET:
+        if mask & px4.FORCE_SET:
             if not self.mission.autopilot.accept_force_setpoints:
                 self._refuse("force", "FORCE setpoint not supported")
                 return
             self._accept(Command(force_ned_n=accel), msg.time_boot_ms)
             return
-        use_accel = (mask & link.ACCEL_IGNORE) == 0
-        use_pos = (mask & link.POSITION_IGNORE) == 0
-        use_vel = (mask & link.VELOCITY_IGNORE) == 0
+        use_accel = (mask & px4.ACCEL_IGNORE) == 0
+        use_pos = (mask & px4.POSITION_IGNORE) == 0
+        use_vel = (mask & px4.VELOCITY_IGNORE) == 0
         values = [accel] if use_accel else []
         position = np.array([msg.x, msg.y, msg.z], dtype=float) if use_pos else None
         velocity = np.array([msg.vx, msg.vy, msg.vz], dtype=float) if use_vel else None
@@ -429,11 +426,11 @@ class Autopilot:
             self._refuse("mask", f"setpoint refused: type mask {mask}")
             return
         if use_pos or use_vel:
-            self._accept(Command(force_ned_n=link.acceleration_ned_to_force(accel, self.mission.autopilot
+            self._accept(Command(force_ned_n=setpoints.acceleration_ned_to_force(accel, self.mission.autopilot
                                                                            .accel_mass_kg) if use_accel else None,
                                  position_ned_m=position, velocity_ned_m_s=velocity), msg.time_boot_ms)
         else:
-            self._accept(Command(force_ned_n=link.acceleration_ned_to_force(accel, self.mission.autopilot
+            self._accept(Command(force_ned_n=setpoints.acceleration_ned_to_force(accel, self.mission.autopilot
                                                                            .accel_mass_kg)), msg.time_boot_ms)
 
     # ---- one step ------------------------------------------------------------------------------------------
@@ -474,7 +471,7 @@ class Autopilot:
         tau = self.mission.plant.attitude_time_constant_s
         self.q = q_sp.copy() if tau <= 0 else slerp(self.q, q_sp, 1.0 - math.exp(-self.dt / tau))
         self._rotation = frames.quaternion_to_matrix(self.q)  # also rotates the odometry's velocity
-        return frames.ned_to_enu(self._rotation @ (thrust_body * self._max_thrust))
+        return frames.ned_to_enu(setpoints.thrust_body_to_force_ned(self.q, thrust_body, self._max_thrust))
 
     def _world_force_ned(self) -> np.ndarray:
         cmd = self.command
@@ -489,7 +486,7 @@ class Autopilot:
             if cmd.position_ned_m is not None:
                 accel = accel + HOLD_KP_1_S2 * (cmd.position_ned_m - P)
             v_ref = cmd.velocity_ned_m_s if cmd.velocity_ned_m_s is not None else np.zeros(3)
-            return link.acceleration_ned_to_force(accel + HOLD_KD_1_S * (v_ref - V), self.mission.autopilot
+            return setpoints.acceleration_ned_to_force(accel + HOLD_KD_1_S * (v_ref - V), self.mission.autopilot
                                                   .accel_mass_kg)
         reference = self.hold_ned if self.hold_ned is not None else P
         v_ref = np.zeros(3)
@@ -497,7 +494,7 @@ class Autopilot:
             reference = np.array([reference[0], reference[1], P[2]])
             v_ref = np.array([0.0, 0.0, LAND_SPEED_M_S])
         accel = HOLD_KP_1_S2 * (reference - P) + HOLD_KD_1_S * (v_ref - V)
-        return link.acceleration_ned_to_force(accel, self.mission.autopilot.accel_mass_kg)
+        return setpoints.acceleration_ned_to_force(accel, self.mission.autopilot.accel_mass_kg)
 
     # ---- telemetry -------------------------------------------------------------------------------------------
     def _telemetry(self) -> None:
@@ -606,7 +603,7 @@ class Autopilot:
         distance = math.sqrt(float(rel @ rel))
         speed = float(rel @ rel_v) / max(distance, 1e-9)
         return self.load_codec.fast_frame(MAV.MAVLink_winch_status_message, self.boot_us, distance, speed,
-                                          self.plant.tension_n / G, math.nan, math.nan,
+                                          self.plant.tension_n / GRAVITY_M_S2, math.nan, math.nan,
                                           MAV.MAV_WINCH_STATUS_HEALTHY, 0)
 
     def _sys_status(self) -> MAV.MAVLink_message:

@@ -24,17 +24,16 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import ode, solve_ivp
 
-if TYPE_CHECKING:
-    from offboard.mission import Mission
+from offboard.kernel.errors import SlungloadError
+from offboard.kernel.model import GRAVITY_M_S2
 
 Array = NDArray[np.float64]
-GRAVITY_M_S2 = 9.81
 CABLE_MODELS = ("hybrid", "rigid")
 # A taut step whose tension at either end is below this fraction of the load's weight is re-integrated with
 # event detection (a tension that dips below zero and back within one step would need a far larger swing).
@@ -46,7 +45,7 @@ TENSION_TOL_N = 1e-9
 MAX_SEGMENTS_PER_STEP = 64
 
 
-class PlantError(ValueError):
+class PlantError(SlungloadError, ValueError):
     """A parameter, state or input the plant cannot represent."""
 
 
@@ -101,18 +100,6 @@ class PlantParams:
                 raise PlantError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.cable_model not in CABLE_MODELS:
             raise PlantError(f"cable_model must be one of {CABLE_MODELS}, got {self.cable_model!r}")
-
-    @classmethod
-    def from_mission(cls, mission: "Mission") -> "PlantParams":
-        """The plant of a mission: [vehicle], [load] and the [plant] section's cable model, limit and lag."""
-        return cls(
-            vehicle_mass_kg=mission.vehicle.mass_kg,
-            load_mass_kg=mission.load.mass_kg,
-            cable_length_m=mission.load.cable_length_m,
-            max_force_n=mission.plant.max_force_n,
-            actuator_time_constant_s=mission.plant.actuator_time_constant_s,
-            cable_model=mission.plant.cable_model,
-        )
 
 
 # --- the physics, on plain floats (cheap inside the solvers' callbacks) -------------------------------------

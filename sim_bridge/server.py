@@ -42,9 +42,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.link import Codec, Endpoint, LinkError
-from offboard.mission import Faults, Mission
-from sim_bridge.autopilot import Autopilot
+from offboard.kernel.errors import BadInput
+from offboard.kernel.mavlink.codec import Codec, LinkError, parse_datagram
+from offboard.kernel.mavlink.endpoint import Endpoint
+from offboard.kernel.mission import Faults, Mission
+from sim_bridge import scenario
 
 MAX_DATAGRAM = 1400
 REORDER_HOLD_S = 0.05
@@ -54,7 +56,7 @@ STALL_RESET_S = 0.25
 Ready = Callable[[str, int], None]
 
 
-class BridgeError(RuntimeError):
+class BridgeError(BadInput):
     """The bridge cannot start as asked (bad URL, port in use)."""
 
 
@@ -139,7 +141,7 @@ class Bridge:
             raise BridgeError(f"{'--listen' if listen else '--connect'} takes a {wanted}:HOST:PORT URL")
         self.mission = mission
         self.lockstep = lockstep
-        self.autopilot = Autopilot(mission)
+        self.autopilot = scenario.autopilot(mission)
         self.parser = Codec(255, 0)
         self.stats = BridgeStats()
         self.peer: tuple[str, int] | None = None if listen is not None else (self.endpoint.host, self.endpoint.port)
@@ -192,17 +194,10 @@ class Bridge:
         self._incoming(data)
 
     def _parse(self, data: bytes) -> None:
-        try:
-            messages = self.parser.parse_buffer(data) or []
-        except Exception:
-            self.stats.drops += 1
-            self.parser.buf, self.parser.buf_index = bytearray(), 0
-            return
+        parsed = parse_datagram(self.parser, data)
+        self.stats.drops += parsed.drops
         autopilot = self.autopilot
-        for msg in messages:
-            if msg.get_type() == "BAD_DATA":
-                self.stats.drops += 1
-                continue
+        for msg in parsed.messages:
             self.stats.rx += 1
             accepted = autopilot.accepted_setpoints
             frames = autopilot.handle(msg)
@@ -210,9 +205,6 @@ class Bridge:
                 self.send(frames)
             if autopilot.accepted_setpoints != accepted:
                 self._free_running = False
-        if self.parser.buf_len() > 0:
-            self.stats.drops += 1
-            self.parser.buf, self.parser.buf_index = bytearray(), 0
         if self._answer is not None and not self._answer.done() and not autopilot.awaiting_setpoint():
             self._answer.set_result(True)
 
@@ -314,12 +306,6 @@ async def serve(mission: Mission, listen: str | None, connect: str | None, locks
             loop.remove_signal_handler(sig)
         bridge.close()
     return bridge.summary()
-
-
-def run_sitl(mission: Mission, listen: str | None, connect: str | None, lockstep: bool,
-             duration_s: float | None = None, ready: Ready | None = None) -> dict[str, object]:
-    """Blocking: serve the bridge on its own event loop; ready(host, port) is called once the socket is bound."""
-    return asyncio.run(serve(mission, listen, connect, lockstep, duration_s, ready))
 
 
 def print_ready(bridge_args: dict[str, object]) -> Ready:

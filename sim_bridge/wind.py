@@ -1,8 +1,8 @@
 """Wind models as forces on each body (N, ENU): constant, the paper's sinusoidal variation, Dryden turbulence.
 
 Every model answers ``forces(t) -> (w_load_n, W_vehicle_n)`` at any t >= 0 (s, simulation time, t = 0 at
-OFFBOARD), so an ODE solver may call it where it likes, and ``mean_forces()`` for the checks that compare
-winds with the controller's bounds. ``from_mission(mission)`` builds the mission's model.
+OFFBOARD), so an ODE solver may call it where it likes. The mission's model is built by
+:func:`sim_bridge.scenario.wind`; the models know nothing of missions.
 
 * constant: w and W of the mission.
 * sinusoidal (the paper's simulation 5): each force keeps its magnitude |F| and turns,
@@ -17,14 +17,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import linalg, signal
 
-if TYPE_CHECKING:
-    from offboard.mission import Mission
+from offboard.kernel.errors import BadInput
 
 Array = NDArray[np.float64]
 FT_M = 0.3048
@@ -34,7 +33,7 @@ BLOCK_SAMPLES = 4096
 RETAINED_BLOCKS = 16
 
 
-class WindError(ValueError):
+class WindError(BadInput, ValueError):
     """A wind model that cannot be built or a time it cannot answer."""
 
 
@@ -43,10 +42,6 @@ class WindModel(Protocol):
 
     def forces(self, t: float) -> tuple[Array, Array]:
         """(w on the load, W on the vehicle) at time t >= 0 s, N, ENU."""
-        ...
-
-    def mean_forces(self) -> tuple[Array, Array]:
-        """The time-average of (w, W), N, ENU."""
         ...
 
 
@@ -75,10 +70,6 @@ class ConstantWind:
     def forces(self, t: float) -> tuple[Array, Array]:
         _check_time(t)
         return self._w, self._W  # type: ignore[attr-defined]
-
-    def mean_forces(self) -> tuple[Array, Array]:
-        return self._w, self._W  # type: ignore[attr-defined]
-
 
 @dataclass(frozen=True)
 class SinusoidalWind:
@@ -113,15 +104,6 @@ class SinusoidalWind:
         _check_time(t)
         return (self._force(self.load_magnitude_n, self.load_direction, t),
                 self._force(self.vehicle_magnitude_n, self.vehicle_direction, t))
-
-    def mean_forces(self) -> tuple[Array, Array]:
-        """The average over one period (the periodic trapezoid rule, exact to rounding for this smooth s)."""
-        if self.omega_rad_s == 0.0:
-            return self.forces(0.0)
-        times = np.arange(1024) * (2.0 * math.pi / abs(self.omega_rad_s) / 1024)
-        samples = [self.forces(float(t)) for t in times]
-        return (np.mean([s[0] for s in samples], axis=0), np.mean([s[1] for s in samples], axis=0))
-
 
 # --- Dryden turbulence ----------------------------------------------------------------------------------------
 
@@ -320,9 +302,6 @@ class DrydenWind:
         w, W = self._blocks[block]
         return w[j] + frac * (w[j + 1] - w[j]), W[j] + frac * (W[j + 1] - W[j])
 
-    def mean_forces(self) -> tuple[Array, Array]:
-        return self._w_mean, self._W_mean
-
     def gust_m_s(self, t: float) -> Array:
         """The gust velocity (ENU, m/s) at t, for logs and tests (drag must be > 0 on one body)."""
         load, vehicle = self.drag_n_s_m
@@ -341,19 +320,3 @@ def _gust_axes(first: Array, second: Array) -> Array:
         e_u = np.array([1.0, 0.0, 0.0])
     e_w = np.array([0.0, 0.0, 1.0])
     return np.stack([e_u, np.cross(e_w, e_u), e_w])
-
-
-def from_mission(mission: "Mission") -> WindModel:
-    """The wind of a mission's [wind] section (constant, sinusoidal or dryden)."""
-    cfg = mission.wind
-    if cfg.model == "constant":
-        return ConstantWind(cfg.load_force_n, cfg.vehicle_force_n)
-    if cfg.model == "sinusoidal":
-        s = cfg.sinusoidal
-        return SinusoidalWind(float(np.linalg.norm(cfg.load_force_n)), float(np.linalg.norm(cfg.vehicle_force_n)),
-                              s.load_direction, s.vehicle_direction, s.amplitude, s.omega_rad_s)
-    if cfg.model == "dryden":
-        d = cfg.dryden
-        return DrydenWind(cfg.load_force_n, cfg.vehicle_force_n, dryden_scales(d.wind_speed_m_s, d.altitude_m),
-                          d.airspeed_m_s, d.load_drag_n_s_m, d.vehicle_drag_n_s_m, cfg.seed)
-    raise WindError(f"unknown wind model {cfg.model!r}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from offboard.model import Params
+from offboard.kernel.model import Params
 
 PAPER = Params(1.1, 0.4, 1.1)
 

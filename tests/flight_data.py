@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from offboard.frames import enu_to_ned
-from offboard.log import LinkHealth, LogSample
-from offboard.model import E3, Params, disturbances
+from offboard.kernel.frames import enu_to_ned
+from offboard.log.schema import LinkHealth, LogSample
+from offboard.kernel.model import E3, Params, disturbances
 
 PARAMS = Params(vehicle_mass_kg=1.1, load_mass_kg=0.4, cable_length_m=1.1)
 W_LOAD = np.array([0.2774687, 0.0, -0.2774687])

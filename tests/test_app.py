@@ -21,13 +21,16 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from offboard import link, preflight
+from offboard.kernel.mavlink import codec
+from offboard.kernel import frames
+from offboard.kernel.mavlink import setpoints
 from offboard.control.controller import Controller
-from offboard.flatness import equilibrium
-from offboard.log import read_stream
-from offboard.mission import load
-from offboard.model import disturbances
-from offboard.trajectory import from_mission as trajectory_from_mission
+from offboard.control.flatness import equilibrium
+from offboard.log.reader import read_stream
+from offboard.kernel import mission as mission_mod
+from offboard.kernel.mission import load
+from offboard.kernel.model import disturbances
+from offboard.kernel.trajectory import from_mission as trajectory_from_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 BASELINE = ROOT / "missions" / "paper" / "baseline.toml"
@@ -255,7 +258,7 @@ def test_hover_equilibrium_force_on_the_wire(output):
     accel_mass_kg maps back to u_*."""
     m = load(BASELINE, ["trajectory.kind=hover", "trajectory.center_m=[1, 2, 3]", f"vehicle.output={output}",
                         "vehicle.yaw_deg=30"])
-    params = preflight.plant_params(m)
+    params = mission_mod.plant_params(m)
     w, W = np.array(m.wind.load_force_n), np.array(m.wind.vehicle_force_n)
     traj = trajectory_from_mission(m.trajectory)
     z, u_star = equilibrium(traj, params, w, W, 0.0)
@@ -263,20 +266,20 @@ def test_hover_equilibrium_force_on_the_wire(output):
     d, D = disturbances(params, w, W)
     u, _ = Controller.from_mission(m).evaluate(z, np.concatenate([d, D, d, D]), traj.jet(0.0, 4))
     assert np.allclose(u, u_star, atol=1e-9)
-    msg = link.setpoint(output, u, m.vehicle, m.autopilot.accel_mass_kg, 1234, 1, 1)
-    decoded = link.Codec(255, 190).decode(bytearray(msg.pack(link.Codec(1, 191))))
+    msg, _ = setpoints.output_mode(m).setpoint(u, 1234, (1, 1))
+    decoded = codec.Codec(255, 190).decode(bytearray(msg.pack(codec.Codec(1, 191))))
     force_ned = np.array([u_star[1], u_star[0], -u_star[2]])
     if output == "thrust_body":
         assert decoded.type_mask == 39 and decoded.time_boot_ms == 1234
         thrust = np.array(decoded.thrust_body) * np.array(m.vehicle.max_thrust_n)
         q = np.array(decoded.q)
-        assert np.allclose(thrust, link.frames.ned_to_frd(force_ned, q), atol=1e-5) and thrust[2] < 0
-        assert np.allclose(link.thrust_body_to_force_ned(q, decoded.thrust_body, m.vehicle.max_thrust_n), force_ned,
-                           atol=1e-4)
+        assert np.allclose(thrust, frames.ned_to_frd(force_ned, q), atol=1e-5) and thrust[2] < 0
+        back = setpoints.thrust_body_to_force_ned(q, decoded.thrust_body, m.vehicle.max_thrust_n)
+        assert np.allclose(back, force_ned, atol=1e-4)
     else:
         assert decoded.type_mask == 3135 and decoded.coordinate_frame == mav.MAV_FRAME_LOCAL_NED
         accel = np.array([decoded.afx, decoded.afy, decoded.afz])
-        assert np.allclose(link.acceleration_ned_to_force(accel, m.autopilot.accel_mass_kg), force_ned, atol=1e-4)
+        assert np.allclose(setpoints.acceleration_ned_to_force(accel, m.autopilot.accel_mass_kg), force_ned, atol=1e-4)
 
 
 def test_slungload_sitl_alone_speaks_px4_to_a_listening_peer(tmp_path):

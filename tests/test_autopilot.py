@@ -16,9 +16,15 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from offboard import frames, link
-from offboard.mission import load
+from offboard.kernel import frames
+from offboard.fly import link
+from offboard.kernel.mavlink import codec
+from offboard.kernel.mavlink import px4
+from offboard.kernel.mavlink import setpoints
+from offboard.kernel.mavlink import telemetry
+from offboard.kernel.mission import load
 from sim_bridge.autopilot import Autopilot, tilt_attitude
+from sim_bridge import scenario
 from sim_bridge.server import FaultInjector
 
 READY_TIMEOUT_S = 30.0
@@ -68,12 +74,12 @@ class Peer:
     """A minimal offboard client on the link: records what it hears, answers telemetry with setpoints."""
 
     lk: link.Link
-    decoder: link.Decoder = field(default_factory=link.Decoder)
-    heartbeats: list[link.Heartbeat] = field(default_factory=list)
+    decoder: telemetry.Decoder = field(default_factory=telemetry.Decoder)
+    heartbeats: list[telemetry.Heartbeat] = field(default_factory=list)
     texts: list[tuple[int, str]] = field(default_factory=list)   # (latest stamp ms, text)
-    states: dict[str, link.Odometry] = field(default_factory=dict)
+    states: dict[str, telemetry.Odometry] = field(default_factory=dict)
     stamps: list[int] = field(default_factory=list)               # LOCAL_POSITION_NED stamps
-    cable: link.Cable | None = None
+    cable: telemetry.Cable | None = None
     answer: object = None                                         # callable(peer, stamp_ms) -> message | None
     messages: list[mav.MAVLink_message] = field(default_factory=list)
 
@@ -93,13 +99,13 @@ class Peer:
     def on_message(self, msg: mav.MAVLink_message) -> None:
         self.messages.append(msg)
         event = self.decoder.decode(msg)
-        if isinstance(event, link.Heartbeat):
+        if isinstance(event, telemetry.Heartbeat):
             self.heartbeats.append(event)
-        elif isinstance(event, link.StatusText):
+        elif isinstance(event, telemetry.StatusText):
             self.texts.append((self.stamps[-1] if self.stamps else -1, event.text))
-        elif isinstance(event, link.Cable):
+        elif isinstance(event, telemetry.Cable):
             self.cable = event
-        elif isinstance(event, link.Odometry):
+        elif isinstance(event, telemetry.Odometry):
             self.states[event.body if event.q_wxyz is not None else "vehicle_lpn"] = event
             if msg.get_type() == "LOCAL_POSITION_NED":
                 self.stamps.append(msg.time_boot_ms)
@@ -113,24 +119,23 @@ class Peer:
         return total * 9.81 * np.array([0.0, 0.0, 1.0]) - np.array(mission.wind.vehicle_force_n) \
             - np.array(mission.wind.load_force_n)
 
-    async def command(self, command: int, *params: float) -> link.CommandAck:
+    async def command(self, command: int, *params: float) -> telemetry.CommandAck:
         return await self.lk.command_long(1, 1, command, *params, timeout_s=1.0, retries=3)
 
-    async def set_mode(self, main: int, sub: int = 0) -> link.CommandAck:
+    async def set_mode(self, main: int, sub: int = 0) -> telemetry.CommandAck:
         return await self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
 
-    async def heartbeat_where(self, predicate, timeout_s: float = 5.0) -> link.Heartbeat:
+    async def heartbeat_where(self, predicate, timeout_s: float = 5.0) -> telemetry.Heartbeat:
         msg = await self.lk.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
                                      and predicate(self.decoder.decode(m)), timeout_s)
         event = self.decoder.decode(msg)
-        assert isinstance(event, link.Heartbeat)
+        assert isinstance(event, telemetry.Heartbeat)
         return event
 
 
 def hover_answer(mission):
     def answer(peer: Peer, stamp_ms: int):
-        return link.setpoint(mission.vehicle.output, peer.hover(mission), mission.vehicle,
-                             mission.autopilot.accel_mass_kg, stamp_ms, 1, 1)
+        return setpoints.output_mode(mission).setpoint(peer.hover(mission), stamp_ms, (1, 1))[0]
     return answer
 
 
@@ -238,8 +243,8 @@ def test_force_setpoints_refused_like_px4_unless_enabled(accept: bool) -> None:
     def force_sp(peer: Peer, stamp_ms: int):
         f = frames.enu_to_ned(peer.hover(mission))
         return mav.MAVLink_set_position_target_local_ned_message(
-            stamp_ms, 1, 1, mav.MAV_FRAME_LOCAL_NED, link.POSITION_IGNORE | link.VELOCITY_IGNORE | link.FORCE_SET
-            | link.YAW_IGNORE, 0, 0, 0, 0, 0, 0, *f, 0, 0)
+            stamp_ms, 1, 1, mav.MAV_FRAME_LOCAL_NED, px4.POSITION_IGNORE | px4.VELOCITY_IGNORE | px4.FORCE_SET
+            | px4.YAW_IGNORE, 0, 0, 0, 0, 0, 0, *f, 0, 0)
 
     async def main(port: int) -> None:
         peer = await Peer.connect(port)
@@ -321,8 +326,7 @@ def lockstep_run(overrides: tuple[str, ...], seconds: float) -> list[tuple[int, 
         flight_ms = stamp_ms - t0["ms"] if "ms" in t0 else 0  # the law depends on flight time, not boot time
         kick = np.array([0.3, -0.2, 0.1]) * math.sin(flight_ms / 300)
         u = peer.hover(mission) - 0.5 * state.state.velocity_m_s + kick
-        return link.setpoint(mission.vehicle.output, u, mission.vehicle, mission.autopilot.accel_mass_kg,
-                             stamp_ms, 1, 1)
+        return setpoints.output_mode(mission).setpoint(u, stamp_ms, (1, 1))[0]
 
     async def main(port: int) -> None:
         peer = await Peer.connect(port)
@@ -399,20 +403,20 @@ def test_fault_injector_loss_duplication_reordering_delay() -> None:
 
 
 def _feed(autopilot: Autopilot, msg: mav.MAVLink_message) -> list[mav.MAVLink_message]:
-    frames_out = autopilot.handle(link.Codec(9, 9).parse_buffer(msg.pack(link.Codec(1, 191)))[0])
-    return [m for f in frames_out for m in link.Codec(9, 9).parse_buffer(f)]
+    frames_out = autopilot.handle(codec.Codec(9, 9).parse_buffer(msg.pack(codec.Codec(1, 191)))[0])
+    return [m for f in frames_out for m in codec.Codec(9, 9).parse_buffer(f)]
 
 
 def test_attitude_follows_its_setpoint_first_order_and_the_force_turns_with_it() -> None:
     tau = 0.1
     mission = load(None, [f"plant.attitude_time_constant_s={tau}"])
-    ap = Autopilot(mission)
-    q_level = link.level_attitude(mission.vehicle.yaw_deg)
+    ap = scenario.autopilot(mission)
+    q_level = setpoints.level_attitude(mission.vehicle.yaw_deg)
     tilted = tilt_attitude(np.array([3.0, 0.0, -14.0]), frames.yaw_enu_to_ned(0.0))
     thrust_body = np.array([0.0, 0.0, -0.36])
 
     def setpoint() -> None:
-        _feed(ap, link.SetAttitudeTargetThrustBody(ap.boot_ms, 1, 1, 39, list(tilted), 0, 0, 0, 0.36, thrust_body))
+        _feed(ap, codec.SetAttitudeTargetThrustBody(ap.boot_ms, 1, 1, 39, list(tilted), 0, 0, 0, 0.36, thrust_body))
 
     for _ in range(3):
         setpoint()
@@ -430,7 +434,7 @@ def test_attitude_follows_its_setpoint_first_order_and_the_force_turns_with_it()
         angle = 2 * math.acos(min(1.0, abs(float(np.dot(ap.q, tilted)))))
         assert math.isclose(angle, angle0 * math.exp(-step * ap.dt / tau), rel_tol=1e-3, abs_tol=1e-6)
     force = ap.plant.applied_force_n
-    expected = frames.ned_to_enu(link.thrust_body_to_force_ned(ap.q, thrust_body, mission.vehicle.max_thrust_n))
+    expected = frames.ned_to_enu(setpoints.thrust_body_to_force_ned(ap.q, thrust_body, mission.vehicle.max_thrust_n))
     assert np.allclose(force, expected, atol=1e-9)
 
 

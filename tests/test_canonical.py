@@ -3,8 +3,8 @@
 import casadi as ca
 import numpy as np
 
-from offboard.canonical import canonical_field, gravity_jet, input_transform, phi, phi_inv
-from offboard.model import disturbances, dynamics
+from offboard.control.canonical import canonical_field, gravity_jet, input_transform, phi, phi_inv
+from offboard.kernel.model import disturbances, dynamics
 from tests.conftest import random_params, random_state, random_unit
 
 

@@ -7,12 +7,15 @@ from __future__ import annotations
 import dataclasses
 
 import casadi as ca
+from functools import partial
+
 import numpy as np
 import pytest
 
-from offboard import closed_loop, mission
-from offboard.model import Params, dynamics
-from sim_bridge import wind as wind_mod
+from offboard.sim import closed_loop
+from offboard.kernel import mission
+from offboard.kernel.model import Params, dynamics
+from sim_bridge import scenario
 
 BASELINE = "missions/paper/baseline.toml"
 
@@ -22,7 +25,7 @@ def rms_last(result: closed_loop.ClosedLoopResult, window_s: float = 20.0) -> fl
     return float(np.sqrt(np.mean(result.error_m[keep] ** 2)))
 
 
-def assert_in_balls(result: closed_loop.ClosedLoopResult, c: mission.Controller) -> None:
+def assert_in_balls(result: closed_loop.ClosedLoopResult, c: mission.ControllerConfig) -> None:
     for block, radius in enumerate((c.d_hat_bound, c.D_hat_bound, c.d_hat_bound, c.D_hat_bound)):
         assert np.linalg.norm(result.xi[:, 3 * block: 3 * block + 3], axis=1).max() <= radius * (1 + 1e-12)
 
@@ -30,8 +33,8 @@ def assert_in_balls(result: closed_loop.ClosedLoopResult, c: mission.Controller)
 @pytest.fixture(scope="module")
 def baseline_120() -> closed_loop.ClosedLoopResult:
     seen: list[tuple[float, float]] = []
-    result = closed_loop.simulate(mission.load(BASELINE), duration_s=120.0,
-                                  progress=lambda t, err: seen.append((t, err)))
+    result = closed_loop.simulate_continuous(mission.load(BASELINE), duration_s=120.0,
+                                             progress=lambda t, err: seen.append((t, err)))
     assert [t for t, _ in seen] == pytest.approx(np.arange(1.0, 121.0))
     return result
 
@@ -50,7 +53,7 @@ def test_baseline_converges(baseline_120: closed_loop.ClosedLoopResult) -> None:
 
 
 def test_estimators_off_does_not_track(baseline_120: closed_loop.ClosedLoopResult) -> None:
-    off = closed_loop.simulate(mission.load(BASELINE, ["controller.estimators=false"]))
+    off = closed_loop.simulate_continuous(mission.load(BASELINE, ["controller.estimators=false"]))
     assert np.all(off.xi == 0.0)
     on_rms = rms_last(dataclasses.replace(baseline_120, t_s=baseline_120.t_s[:6001], z=baseline_120.z[:6001],
                                           desired_m=baseline_120.desired_m[:6001]))
@@ -60,7 +63,7 @@ def test_estimators_off_does_not_track(baseline_120: closed_loop.ClosedLoopResul
 @pytest.mark.parametrize("name", ["model_mismatch", "time_varying_wind"])
 def test_robust_missions_still_track(name: str) -> None:
     m = mission.load(f"missions/paper/{name}.toml")
-    r = closed_loop.simulate(m)
+    r = closed_loop.simulate_continuous(m)
     assert rms_last(r) < 0.05
     assert r.tension_n.min() > 0.0
     assert_in_balls(r, m.controller)
@@ -73,10 +76,10 @@ def test_sampled_loop_converges_to_the_continuous_one() -> None:
     """The zero-order hold delays the force by half a period on average: the gap to the continuous loop is
     millimetres at 250 Hz and shrinks in proportion to the period."""
     m = mission.load(BASELINE)
-    cont = closed_loop.simulate(m, duration_s=8.0)
+    cont = closed_loop.simulate_continuous(m, duration_s=8.0)
     gaps = []
     for rate in (250.0, 1000.0):
-        zoh = closed_loop.simulate(m, duration_s=8.0, rate_hz=rate)
+        zoh = closed_loop.simulate_sampled(m, rate, duration_s=8.0)
         assert zoh.t_s.size == int(8 * rate) + 1 and zoh.t_s[1] == pytest.approx(1 / rate)
         on_grid = np.searchsorted(zoh.t_s, cont.t_s - 1e-9)
         gaps.append(max(np.max(np.abs(zoh.z[on_grid] - cont.z)), np.max(np.abs(zoh.xi[on_grid] - cont.xi))))
@@ -88,23 +91,23 @@ def test_estimate_out_of_its_ball_is_a_domain_error() -> None:
     m = mission.load(BASELINE)
     xi0 = np.zeros(12)
     xi0[0] = 1.6                                                  # ||d_T|| > d_hat_bound = 1.5
-    for rate in (None, 100.0):
+    for simulate in (closed_loop.simulate_continuous, partial(closed_loop.simulate_sampled, rate_hz=100.0)):
         with pytest.raises(closed_loop.ControllerDomainError, match="d_T") as info:
-            closed_loop.simulate(m, duration_s=1.0, rate_hz=rate, xi0=xi0)
+            simulate(m, duration_s=1.0, xi0=xi0)
         assert info.value.t_s == 0.0 and info.value.result.t_s.size == 0
 
 
 def test_divergent_sampled_loop_stops_with_the_samples_so_far() -> None:
     """At 1 Hz the held force destabilises the loop; the run ends with a typed error, not a traceback: on the
     rigid plant (4) the state diverges, on the bridge's plant the cable goes slack first."""
-    m = mission.load(BASELINE, ["plant.cable_model=rigid"])
+    m = mission.load(BASELINE, ["plant.cable_model=rigid", "sim.max_slack_s=1000"])
     with pytest.raises(closed_loop.ControllerDomainError) as info:
-        closed_loop.simulate(m, duration_s=60.0, rate_hz=1.0)
+        closed_loop.simulate_sampled(m, 1.0, duration_s=60.0)
     result = info.value.result
-    assert "not finite" in info.value.reason
+    assert "not finite" in info.value.reason or "diverged" in info.value.reason
     assert 0 < result.t_s.size < 60 and result.t_s[-1] < info.value.t_s
     with pytest.raises(closed_loop.CableSlackError) as slack:
-        closed_loop.simulate(mission.load(BASELINE), duration_s=60.0, rate_hz=1.0)
+        closed_loop.simulate_sampled(mission.load(BASELINE), 1.0, duration_s=60.0)
     assert "slack" in slack.value.reason and slack.value.t_s < 60 and slack.value.result.slack is not None
 
 
@@ -123,7 +126,7 @@ def test_plant_field_matches_offboard_model(rng: np.random.Generator) -> None:
 
 def test_sinusoidal_winds_follow_the_contract() -> None:
     m = mission.load("missions/paper/time_varying_wind.toml")
-    winds, cfg = wind_mod.from_mission(m), m.wind
+    winds, cfg = scenario.wind(m), m.wind
     for t in (0.0, 1.0, 2.5):
         w, W = winds.forces(t)
         s = np.array([2.0 + 0.1 * np.cos(t), 2.0 + 0.1 * np.sin(t), 1.0])
@@ -138,7 +141,7 @@ def test_fast_gain_set_tracks_to_millimetres(rate_hz: float | None) -> None:
     RMS error over the last 20 s below 5 mm, in continuous time and sampled at 250 Hz as the app runs."""
     m = mission.load(BASELINE, ["controller.gain_set=fast"])
     assert m.controller.k_dT == mission.GAIN_SETS["fast"]["k_dT"]
-    r = closed_loop.simulate(m, rate_hz=rate_hz)
+    r = closed_loop.simulate_sampled(m, rate_hz)
     assert rms_last(r) < 0.005 and r.error_m[-1] < 0.005
     assert r.tension_n.min() > 0.0
     assert_in_balls(r, m.controller)
@@ -148,7 +151,7 @@ def test_more_excitation_identifies_d_sooner() -> None:
     """Fig. 7i: the faster the figure-eight (period 12 -> 8 -> 6 s), the smaller ||d_T - d|| at 60 s."""
     errors = []
     for period in (12, 8, 6):
-        r = closed_loop.simulate(mission.load(f"missions/paper/excitation_{period}s.toml"), duration_s=60.0)
+        r = closed_loop.simulate_continuous(mission.load(f"missions/paper/excitation_{period}s.toml"), duration_s=60.0)
         errors.append(float(np.linalg.norm(r.xi[-1, 0:3] - r.d_true)))
     assert errors[0] > errors[1] > errors[2]
 
@@ -159,7 +162,7 @@ def test_larger_v_bar_saturates_the_estimates_sooner() -> None:
     first = {}
     for v_bar in (2, 20, 200):
         m = mission.load(f"missions/paper/large_offset_vbar_{v_bar}.toml")
-        r = closed_loop.simulate(m, duration_s=10.0)
+        r = closed_loop.simulate_continuous(m, duration_s=10.0)
         hit = np.linalg.norm(r.xi[:, 0:3], axis=1) >= 0.95 * m.controller.d_hat_bound
         first[v_bar] = float(r.t_s[np.argmax(hit)]) if hit.any() else np.inf
     assert first[200] < first[20] < 10.0 and first[2] == np.inf

@@ -13,10 +13,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from offboard import canonical, mission, trajectory
+from offboard.control import canonical
+from offboard.kernel import mission
+from offboard.kernel import trajectory
 from offboard.control import law
 from offboard.control.controller import Controller, Gains
-from offboard.model import Params, disturbances, dynamics
+from offboard.kernel.model import Params, disturbances, dynamics
 
 BASE = dict(mission.PAPER_GAINS)
 GAIN_SETS = {

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from offboard.flatness import equilibrium, feasibility
-from offboard.model import E3, constraint, dynamics, tension
+from offboard.control.flatness import equilibrium, feasibility
+from offboard.kernel.model import E3, constraint, dynamics, tension
 from tests.conftest import PAPER, random_params
 from tests.test_trajectory import TRAJECTORIES, central_difference
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from offboard import frames
+from offboard.kernel import frames
 
 
 def test_enu_ned_axes():

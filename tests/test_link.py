@@ -10,8 +10,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as stock
 
-from offboard import frames, link
-from offboard.mission import load
+from offboard.kernel import frames
+from offboard.fly import link
+from offboard.kernel.mavlink import codec
+from offboard.kernel.mavlink import endpoint
+from offboard.kernel.mavlink import setpoints
+from offboard.kernel.mavlink import telemetry
+from offboard.kernel.mission import load
 
 # SET_ATTITUDE_TARGET (82) as common.xml defines it: base fields in declaration order, then the extension.
 SET_ATTITUDE_TARGET_FIELDS = [("uint32_t", "time_boot_ms", 1), ("uint8_t", "target_system", 1),
@@ -64,7 +69,7 @@ def frame_parts(frame: bytes) -> tuple[bytes, bytes, int]:
 
 def test_crc_extra_of_the_definition_excludes_the_extension() -> None:
     assert crc_extra("SET_ATTITUDE_TARGET", SET_ATTITUDE_TARGET_FIELDS) == 49
-    assert link.SetAttitudeTargetThrustBody.crc_extra == 49
+    assert codec.SetAttitudeTargetThrustBody.crc_extra == 49
     assert crc_extra("SET_ATTITUDE_TARGET", SET_ATTITUDE_TARGET_FIELDS + SET_ATTITUDE_TARGET_EXTENSIONS) != 49
 
 
@@ -74,11 +79,11 @@ def test_thrust_body_bytes_match_the_definition(seed: int) -> None:
     force = rng.normal(0.0, 6.0, 3) + np.array([0.0, 0.0, 14.0])
     yaw = float(rng.uniform(-180, 180))
     stamp = int(rng.integers(0, 2**32))
-    msg = link.thrust_body_setpoint(force, yaw, (20.0, 20.0, 40.0), stamp, 1, 1)
-    codec = link.Codec(7, 191)
-    header, payload, crc = frame_parts(msg.pack(codec))
+    msg = setpoints.thrust_body_setpoint(force, yaw, (20.0, 20.0, 40.0), stamp, 1, 1)
+    sender = codec.Codec(7, 191)
+    header, payload, crc = frame_parts(msg.pack(sender))
     assert header[1:] == bytes([len(payload), 0, 0, 0, 7, 191, 82, 0, 0])
-    q, thrust_body = link.force_to_thrust_body(force, yaw, (20.0, 20.0, 40.0))
+    q, thrust_body = setpoints.force_to_thrust_body(force, yaw, (20.0, 20.0, 40.0))
     values = {"time_boot_ms": stamp, "target_system": 1, "target_component": 1, "type_mask": 39, "q": list(q),
               "body_roll_rate": 0.0, "body_pitch_rate": 0.0, "body_yaw_rate": 0.0,
               "thrust": min(1.0, float(np.linalg.norm(np.clip(thrust_body, -1, 1)))),
@@ -88,8 +93,8 @@ def test_thrust_body_bytes_match_the_definition(seed: int) -> None:
     assert payload == full.rstrip(b"\x00") or payload == full
     assert crc == x25(header[1:] + payload + bytes([49]))
     # Decoded back by the link's codec, with the extension; by a stock decoder, the base fields.
-    back = link.Codec(1, 1).parse_buffer(msg.get_msgbuf())[0]
-    assert isinstance(back, link.SetAttitudeTargetThrustBody)
+    back = codec.Codec(1, 1).parse_buffer(msg.get_msgbuf())[0]
+    assert isinstance(back, codec.SetAttitudeTargetThrustBody)
     assert np.allclose(back.thrust_body, np.float32(values["thrust_body"]), atol=0)
     assert back.type_mask == 39 and back.time_boot_ms == stamp
     old = stock.MAVLink(None).parse_buffer(msg.get_msgbuf())[0]
@@ -98,17 +103,17 @@ def test_thrust_body_bytes_match_the_definition(seed: int) -> None:
 
 def test_truncated_extension_decodes_as_zeros() -> None:
     """MAVLink 2 strips trailing zero bytes: a thrust along body x only ends the payload early."""
-    msg = link.SetAttitudeTargetThrustBody(5, 1, 1, 39, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5, [0.5, 0.0, 0.0])
-    _, payload, _ = frame_parts(msg.pack(link.Codec(1, 191)))
+    msg = codec.SetAttitudeTargetThrustBody(5, 1, 1, 39, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5, [0.5, 0.0, 0.0])
+    _, payload, _ = frame_parts(msg.pack(codec.Codec(1, 191)))
     assert len(payload) == 43
-    back = link.Codec(1, 1).parse_buffer(msg.get_msgbuf())[0]
+    back = codec.Codec(1, 1).parse_buffer(msg.get_msgbuf())[0]
     assert back.thrust_body == [0.5, 0.0, 0.0]
 
 
 def test_mavlink1_cannot_carry_the_extension() -> None:
-    msg = link.SetAttitudeTargetThrustBody(5, 1, 1, 39, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5)
-    with pytest.raises(link.LinkError):
-        msg.pack(link.Codec(1, 191), force_mavlink1=True)
+    msg = codec.SetAttitudeTargetThrustBody(5, 1, 1, 39, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5)
+    with pytest.raises(codec.LinkError):
+        msg.pack(codec.Codec(1, 191), force_mavlink1=True)
 
 
 @pytest.mark.parametrize("seed", range(10))
@@ -116,8 +121,8 @@ def test_acceleration_setpoint_bytes_and_force_round_trip(seed: int) -> None:
     rng = np.random.default_rng(100 + seed)
     force = rng.normal(0.0, 5.0, 3) + np.array([0.0, 0.0, 14.7])
     mass = float(rng.uniform(0.5, 3.0))
-    msg = link.acceleration_setpoint(force, mass, 1234, 1, 1)
-    _, payload, _ = frame_parts(msg.pack(link.Codec(1, 191)))
+    msg = setpoints.acceleration_setpoint(force, mass, 1234, 1, 1)
+    _, payload, _ = frame_parts(msg.pack(codec.Codec(1, 191)))
     # Wire order of SET_POSITION_TARGET_LOCAL_NED: time_boot_ms, x..z, vx..vz, afx..afz, yaw, yaw_rate,
     # type_mask (uint16), target_system, target_component, coordinate_frame.
     fields = struct.unpack("<I11fHBBB", payload.ljust(53, b"\x00"))
@@ -125,7 +130,7 @@ def test_acceleration_setpoint_bytes_and_force_round_trip(seed: int) -> None:
     accel_ned = np.array(fields[7:10])
     expected = frames.enu_to_ned(force) / mass + np.array([0.0, 0.0, 9.81])
     assert np.allclose(accel_ned, expected, rtol=1e-6, atol=1e-6)
-    back = frames.ned_to_enu(link.acceleration_ned_to_force(accel_ned, mass))
+    back = frames.ned_to_enu(setpoints.acceleration_ned_to_force(accel_ned, mass))
     assert np.allclose(back, force, rtol=1e-6, atol=1e-5)
 
 
@@ -143,15 +148,15 @@ def test_hover_force_on_the_wire_in_frd_normalised(seed: int) -> None:
     u, _, _ = hover_force(mission, rng)
     yaw = float(rng.uniform(-180, 180))
     max_thrust = np.array(mission.vehicle.max_thrust_n)
-    msg = link.thrust_body_setpoint(u, yaw, max_thrust, 0, 1, 1)
-    back = link.Codec(1, 1).parse_buffer(msg.pack(link.Codec(1, 191)))[0]
+    msg = setpoints.thrust_body_setpoint(u, yaw, max_thrust, 0, 1, 1)
+    back = codec.Codec(1, 1).parse_buffer(msg.pack(codec.Codec(1, 191)))[0]
     tb = np.array(back.thrust_body)
     assert tb[2] < 0 and np.isclose(tb[2] * max_thrust[2], -u[2], atol=1e-5)  # up is -z body
     # Heading yaw (ENU, from East): body forward = (cos, sin, 0) ENU, right = (sin, -cos, 0) ENU.
     c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
     assert np.isclose(tb[0] * max_thrust[0], u[0] * c + u[1] * s, atol=1e-5)
     assert np.isclose(tb[1] * max_thrust[1], u[0] * s - u[1] * c, atol=1e-5)
-    world = frames.ned_to_enu(link.thrust_body_to_force_ned(np.array(back.q), tb, max_thrust))
+    world = frames.ned_to_enu(setpoints.thrust_body_to_force_ned(np.array(back.q), tb, max_thrust))
     assert np.allclose(world, u, atol=1e-4)
 
 
@@ -160,23 +165,23 @@ def test_hover_force_in_acceleration_mode_maps_back(seed: int) -> None:
     mission = load(None, ["vehicle.output=\"acceleration\""])
     u, _, _ = hover_force(mission, np.random.default_rng(50 + seed))
     mass = mission.autopilot.accel_mass_kg
-    msg = link.setpoint(mission.vehicle.output, u, mission.vehicle, mass, 0, 1, 1)
-    back = stock.MAVLink(None).parse_buffer(msg.pack(link.Codec(1, 191)))[0]
-    force = frames.ned_to_enu(link.acceleration_ned_to_force(np.array([back.afx, back.afy, back.afz]), mass))
+    msg, _ = setpoints.output_mode(mission).setpoint(u, 0, (1, 1))
+    back = stock.MAVLink(None).parse_buffer(msg.pack(codec.Codec(1, 191)))[0]
+    force = frames.ned_to_enu(setpoints.acceleration_ned_to_force(np.array([back.afx, back.afy, back.afz]), mass))
     assert np.allclose(force, u, atol=1e-5)
 
 
 def test_decoder_tells_the_load_from_the_vehicle() -> None:
-    decoder = link.Decoder(target_system=1, target_component=1, load_system=1, load_component=25)
-    q = link.level_attitude(30.0)
+    decoder = telemetry.Decoder(target_system=1, target_component=1, load_system=1, load_component=25)
+    q = setpoints.level_attitude(30.0)
     v_ned = np.array([1.0, -2.0, 0.5])
     v_body = frames.ned_to_frd(v_ned, q)
     msg = stock.MAVLink_odometry_message(2_000_000, 1, 12, 1.0, 2.0, -3.0, list(q), *v_body, 0, 0, 0,
                                          [float("nan")] + [0.0] * 20, [float("nan")] + [0.0] * 20)
     events = {}
     for component in (1, 25, 26):
-        frame = msg.pack(link.Codec(1, component))
-        events[component] = decoder.decode(link.Codec(9, 9).parse_buffer(frame)[0])
+        frame = msg.pack(codec.Codec(1, component))
+        events[component] = decoder.decode(codec.Codec(9, 9).parse_buffer(frame)[0])
     assert events[1].body == "vehicle" and events[25].body == "load" and events[26] is None
     assert np.allclose(events[1].state.position_m, [2.0, 1.0, 3.0])
     assert np.allclose(events[1].state.velocity_m_s, frames.ned_to_enu(v_ned), atol=1e-6)
@@ -184,16 +189,16 @@ def test_decoder_tells_the_load_from_the_vehicle() -> None:
 
 
 def test_endpoint_urls() -> None:
-    assert link.Endpoint.parse("udpin:0.0.0.0:14540") == link.Endpoint("udpin", "0.0.0.0", 14540)
-    assert link.Endpoint.parse("udpout://127.0.0.1:14580") == link.Endpoint("udpout", "127.0.0.1", 14580)
-    assert link.Endpoint.parse("/dev/ttyACM0:921600") == link.Endpoint("serial", "/dev/ttyACM0", 921600)
+    assert endpoint.Endpoint.parse("udpin:0.0.0.0:14540") == endpoint.Endpoint("udpin", "0.0.0.0", 14540)
+    assert endpoint.Endpoint.parse("udpout://127.0.0.1:14580") == endpoint.Endpoint("udpout", "127.0.0.1", 14580)
+    assert endpoint.Endpoint.parse("/dev/ttyACM0:921600") == endpoint.Endpoint("serial", "/dev/ttyACM0", 921600)
     for bad in ("udp:1.2.3.4:5", "udpin:host", "udpout:h:99999", "tcp:1:2"):
-        with pytest.raises(link.LinkError):
-            link.Endpoint.parse(bad)
+        with pytest.raises(codec.LinkError):
+            endpoint.Endpoint.parse(bad)
 
 
 def heartbeat_frame(system: int, component: int) -> bytes:
-    return link.heartbeat_onboard().pack(link.Codec(system, component))
+    return link.heartbeat_onboard().pack(codec.Codec(system, component))
 
 
 def test_several_messages_per_datagram_and_bad_frames_counted() -> None:
@@ -217,7 +222,7 @@ def test_several_messages_per_datagram_and_bad_frames_counted() -> None:
         assert reply.get_srcComponent() == 191 and reply.type == stock.MAV_TYPE_ONBOARD_CONTROLLER
         sock.close()
         lk.close()
-        with pytest.raises(link.LinkError):
+        with pytest.raises(codec.LinkError):
             lk.send(link.heartbeat_onboard())
 
     asyncio.run(main())
@@ -233,7 +238,7 @@ def test_command_long_retries_and_matches_command_and_ids() -> None:
         seen: list[object] = []
 
         async def respond() -> None:
-            autopilot, other = link.Codec(1, 1), link.Codec(2, 1)
+            autopilot, other = codec.Codec(1, 1), codec.Codec(2, 1)
             while True:
                 data, addr = await loop.sock_recvfrom(responder, 1000)
                 cmd = stock.MAVLink(None).parse_buffer(data)[0]
@@ -329,7 +334,7 @@ def test_fast_frames_equal_pymavlink_frames_and_sequence_advances(seed: int) -> 
          (9, f[0], f[1], f[2], 0.0, 0.0, 1, 0)),
     ]
     for msg_type, fields, wire in cases:
-        slow, fast = link.Codec(3, 25), link.Codec(3, 25)
+        slow, fast = codec.Codec(3, 25), codec.Codec(3, 25)
         slow.seq = fast.seq = int(rng.integers(0, 256))
         expected = slow.frame(msg_type(*fields))
         assert fast.fast_frame(msg_type, *wire) == expected

@@ -19,7 +19,9 @@ import pytest
 from mcap.reader import make_reader
 
 from tests.flight_data import MISSION_TABLE, circle_jet, flight
-from offboard.log import CHANNELS, FlightLog, LogError, encode, read_stream, recover
+from offboard.log.reader import read_stream, recover
+from offboard.log.schema import CHANNELS, LogError
+from offboard.log.writer import FlightLog, encode
 
 TESTS = Path(__file__).resolve().parent
 PYMCAP = Path(sys.executable).with_name("pymcap-cli")
@@ -273,7 +275,7 @@ import os, sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[3])
 from tests.flight_data import MISSION_TABLE, flight
-from offboard.log import FlightLog
+from offboard.log.writer import FlightLog
 
 samples = flight(duration_s=60.0, rng=np.random.default_rng(1), t_start=0.0)
 progress = os.open(sys.argv[2], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)

@@ -9,8 +9,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from offboard import cli, mission
-from offboard.mission import MissionError, Vec3
+from offboard import cli
+from offboard.kernel import mission
+from offboard.kernel.mission import MissionError, Vec3
 
 BASELINE = Path("missions/paper/baseline.toml")
 MISSIONS = sorted(Path("missions").rglob("*.toml"))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from offboard.model import ModelError, Params, constraint, constraint_jacobian, disturbances, dynamics, tension
+from offboard.kernel.model import ModelError, Params, constraint, constraint_jacobian, disturbances, dynamics, tension
 from tests.conftest import PAPER, random_params, random_state
 
 

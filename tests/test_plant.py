@@ -12,8 +12,9 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from offboard import mission as mission_mod
-from offboard import model
+from offboard.kernel import mission as mission_mod
+from offboard.kernel import model
+from sim_bridge import scenario
 from sim_bridge.plant import (
     Plant,
     PlantError,
@@ -349,10 +350,10 @@ def test_force_limit_scales_the_command_onto_the_ball() -> None:
 def test_from_mission_reads_the_plant_section() -> None:
     mission = mission_mod.load(None, ["plant.max_force_n=30.0", "plant.actuator_time_constant_s=0.05",
                                       "plant.cable_model=rigid", "load.cable_length_m=1.3"])
-    params = PlantParams.from_mission(mission)
+    params = scenario.plant_params(mission)
     assert (params.vehicle_mass_kg, params.load_mass_kg, params.cable_length_m) == (1.1, 0.4, 1.3)
     assert (params.max_force_n, params.actuator_time_constant_s, params.cable_model) == (30.0, 0.05, "rigid")
-    ideal = PlantParams.from_mission(mission_mod.load(None))
+    ideal = scenario.plant_params(mission_mod.load(None))
     assert ideal.max_force_n == math.inf and ideal.actuator_time_constant_s == 0.0
     assert ideal.cable_model == "hybrid"
 

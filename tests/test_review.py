@@ -12,7 +12,8 @@ from matplotlib.image import imread
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from offboard.log import FlightLog, LogSample
+from offboard.log.schema import LogSample
+from offboard.log.writer import FlightLog
 from offboard.metrics import FlightSamples, LinkSamples, compute_metrics, relative_difference
 from offboard.review import equilibrium_of, load, review, review_overlay
 from tests.flight_data import MISSION_TABLE, circle_jet, flight
@@ -134,8 +135,10 @@ def test_figures_are_written(fly_log: tuple[Path, list[LogSample], dict], tmp_pa
 
 def test_equilibrium_from_the_logged_jet_matches_the_mission_trajectory(
         fly_log: tuple[Path, list[LogSample], dict]) -> None:
-    from offboard import flatness, mission, trajectory
-    from offboard.model import Params
+    from offboard.control import flatness
+    from offboard.kernel import mission
+    from offboard.kernel import trajectory
+    from offboard.kernel.model import Params
 
     data = load(fly_log[0])
     z_star, u_star = equilibrium_of(data)  # type: ignore[misc]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.log import iter_topic, read_stream
+from offboard.log.reader import iter_topic, read_stream
 
 ROOT = Path(__file__).resolve().parents[1]
 BASELINE = ROOT / "missions" / "paper" / "baseline.toml"

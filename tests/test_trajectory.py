@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from offboard import mission
-from offboard.trajectory import Circle, Hover, Lemniscate, Waypoints, from_mission, rotation
+from offboard.kernel import mission
+from offboard.kernel.trajectory import Circle, Hover, Lemniscate, Waypoints, from_mission, rotation
 
 TILT = rotation(1, np.radians(25)) @ rotation(2, np.radians(25))
 TRAJECTORIES = {

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
-from scipy.integrate import quad
 
-from offboard import mission as mission_mod
+from offboard.kernel import mission as mission_mod
+from sim_bridge import scenario
 from sim_bridge import wind as wind_mod
 from sim_bridge.wind import (
     ConstantWind,
@@ -35,19 +35,18 @@ def integral_scale_m(x: np.ndarray, dt: float, airspeed: float, max_lag_s: float
 
 def test_constant_wind_is_the_missions_forces_at_every_time() -> None:
     mission = mission_mod.load(None, ["wind.load_force_n=[0.3, -0.1, 0.2]", "wind.vehicle_force_n=[1, 2, 3]"])
-    wind = wind_mod.from_mission(mission)
+    wind = scenario.wind(mission)
     assert isinstance(wind, ConstantWind)
     for t in np.random.default_rng(0).uniform(0, 1000, 50):
         w, W = wind.forces(float(t))
         np.testing.assert_array_equal(w, [0.3, -0.1, 0.2])
         np.testing.assert_array_equal(W, [1.0, 2.0, 3.0])
-    np.testing.assert_array_equal(wind.mean_forces()[1], [1.0, 2.0, 3.0])
 
 
 def test_sinusoidal_wind_is_the_papers_simulation_5() -> None:
     """W = 0.1 M g s/|s|, s = (2 + 0.1 cos t, 2 + 0.1 sin t, 1); w = 0.1 m g s/|s|, s = (1 + 0.1 cos t,
     0.1 sin t, -1): the paper's mission file through from_mission."""
-    wind = wind_mod.from_mission(mission_mod.load(mission_mod.resources.files("offboard.missions.paper")
+    wind = scenario.wind(mission_mod.load(mission_mod.resources.files("offboard.missions.paper")
                                                   .joinpath("time_varying_wind.toml")))
     assert isinstance(wind, SinusoidalWind)
     for t in np.random.default_rng(1).uniform(0, 200, 200):
@@ -58,7 +57,7 @@ def test_sinusoidal_wind_is_the_papers_simulation_5() -> None:
         np.testing.assert_allclose(w, 0.1 * m * G * s_w / np.linalg.norm(s_w), rtol=1e-6)
 
 
-def test_sinusoidal_wind_keeps_each_magnitude_and_its_mean_is_the_period_average() -> None:
+def test_sinusoidal_wind_keeps_each_magnitude() -> None:
     rng = np.random.default_rng(2)
     for _ in range(20):
         wind = SinusoidalWind(float(rng.uniform(0.1, 2)), float(rng.uniform(0.1, 2)),
@@ -68,11 +67,6 @@ def test_sinusoidal_wind_keeps_each_magnitude_and_its_mean_is_the_period_average
             w, W = wind.forces(float(t))
             assert np.linalg.norm(w) == pytest.approx(wind.load_magnitude_n, rel=1e-12)
             assert np.linalg.norm(W) == pytest.approx(wind.vehicle_magnitude_n, rel=1e-12)
-        period = 2 * math.pi / wind.omega_rad_s
-        mean_w, mean_W = wind.mean_forces()
-        for i in range(3):
-            assert mean_W[i] == pytest.approx(quad(lambda t: wind.forces(t)[1][i], 0, period)[0] / period,
-                                              abs=1e-10)
 
 
 def test_sinusoidal_direction_through_zero_is_refused() -> None:
@@ -122,8 +116,11 @@ def test_dryden_lag_one_correlation_is_exact_at_any_step() -> None:
         assert np.corrcoef(u[:-1], u[1:])[0, 1] == pytest.approx(math.exp(-dt / T), abs=0.01)
 
 
+DRYDEN_MEAN_W, DRYDEN_MEAN_VEHICLE = np.array([0.1, 0.0, -0.05]), np.array([0.6, 0.8, 0.2])
+
+
 def make_dryden(seed: int, grid_dt_s: float | None = None) -> DrydenWind:
-    return DrydenWind((0.1, 0.0, -0.05), (0.6, 0.8, 0.2), dryden_scales(5.0, 10.0), 5.0, 0.1, 0.3, seed,
+    return DrydenWind(DRYDEN_MEAN_W, DRYDEN_MEAN_VEHICLE, dryden_scales(5.0, 10.0), 5.0, 0.1, 0.3, seed,
                       grid_dt_s=grid_dt_s)
 
 
@@ -147,7 +144,7 @@ def test_dryden_forces_are_the_mean_plus_drag_times_the_exact_gusts_interpolated
     # the u axis is the mean vehicle force's horizontal direction (0.6, 0.8), v to its left, w up
     axes = np.array([[0.6, 0.8, 0.0], [-0.8, 0.6, 0.0], [0.0, 0.0, 1.0]])
     gust_enu = reference @ axes
-    mean_w, mean_W = wind.mean_forces()
+    mean_w, mean_W = DRYDEN_MEAN_W, DRYDEN_MEAN_VEHICLE
     for k in (0, 1, 17, wind_mod.BLOCK_SAMPLES - 1, wind_mod.BLOCK_SAMPLES, count - 1):
         w, W = wind.forces(k * dt)
         np.testing.assert_allclose(W, mean_W + 0.3 * gust_enu[k], atol=1e-12)
@@ -160,7 +157,7 @@ def test_dryden_forces_are_the_mean_plus_drag_times_the_exact_gusts_interpolated
 def test_dryden_forces_have_the_models_spread_over_a_long_flight() -> None:
     wind = make_dryden(9, grid_dt_s=0.05)
     samples = np.array([wind.forces(k * 0.05)[1] for k in range(100_000)])  # 5000 s, the vehicle's force
-    gust = (samples - wind.mean_forces()[1]) / 0.3
+    gust = (samples - DRYDEN_MEAN_VEHICLE) / 0.3
     horizontal = np.sqrt(0.5 * (gust[:, 0].var() + gust[:, 1].var()))
     assert horizontal == pytest.approx(wind.scales.sigma_m_s[0], rel=0.10)
     assert gust[:, 2].std() == pytest.approx(wind.scales.sigma_m_s[2], rel=0.10)
@@ -180,10 +177,9 @@ def test_from_mission_builds_the_dryden_model_from_its_keys() -> None:
     mission = mission_mod.load(None, ["wind.model=dryden", "wind.dryden.wind_speed_m_s=6.0",
                                       "wind.dryden.altitude_m=20.0", "wind.dryden.airspeed_m_s=4.0",
                                       "wind.seed=3"])
-    wind = wind_mod.from_mission(mission)
+    wind = scenario.wind(mission)
     assert isinstance(wind, DrydenWind)
     assert wind.scales == dryden_scales(6.0, 20.0) and wind.airspeed_m_s == 4.0
     assert wind.drag_n_s_m == (mission.wind.dryden.load_drag_n_s_m, mission.wind.dryden.vehicle_drag_n_s_m)
-    np.testing.assert_array_equal(wind.mean_forces()[1], mission.wind.vehicle_force_n)
-    same = wind_mod.from_mission(mission)
+    same = scenario.wind(mission)
     np.testing.assert_array_equal(wind.forces(12.345)[0], same.forces(12.345)[0])

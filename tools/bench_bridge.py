@@ -20,11 +20,13 @@ import time
 
 import numpy as np
 
-from offboard import link
-from offboard.mission import Mission, load
+from offboard.fly import link
+from offboard.kernel.mavlink import codec, setpoints
+from pymavlink.dialects.v20 import common as mavlink
+from offboard.kernel.mission import Mission, load
 from sim_bridge.server import Bridge
 
-MAV = link.MAV
+MAV = mavlink
 
 
 class Harness:
@@ -36,7 +38,7 @@ class Harness:
         self.out: list[bytes] = []
         self.datagrams = 0
         self.bridge._outgoing = self.capture  # type: ignore[attr-defined]  (no socket: capture the datagrams)
-        self.peer = link.Codec(1, 191)
+        self.peer = codec.Codec(1, 191)
         self.hover = (mission.vehicle.mass_kg + mission.load.mass_kg) * 9.81 * np.array([0.0, 0.0, 1.0]) \
             - np.array(mission.wind.vehicle_force_n) - np.array(mission.wind.load_force_n)
         self.bridge_s = 0.0
@@ -55,8 +57,7 @@ class Harness:
         self.out.clear()
         if stamp is None:
             return None
-        sp = link.setpoint(self.mission.vehicle.output, self.hover, self.mission.vehicle,
-                           self.mission.autopilot.accel_mass_kg, stamp, 1, 1)
+        sp, _ = setpoints.output_mode(self.mission).setpoint(self.hover, stamp, (1, 1))
         return sp.pack(self.peer)
 
     def command(self, command: int, *params: float) -> None:
@@ -152,8 +153,8 @@ def udp_figures(mission_path: str | None, seconds: float) -> str:
             hover = (mission.vehicle.mass_kg + mission.load.mass_kg) * 9.81 * np.array([0.0, 0.0, 1.0]) \
                 - np.array(mission.wind.vehicle_force_n) - np.array(mission.wind.load_force_n)
             lk = await link.Link.open(f"udpout:127.0.0.1:{port}", 1, 191)
-            lk.subscribe(lambda m: lk.send(link.setpoint(mission.vehicle.output, hover, mission.vehicle,
-                                                         mission.autopilot.accel_mass_kg, m.time_boot_ms, 1, 1))
+            output = setpoints.output_mode(mission)
+            lk.subscribe(lambda m: lk.send(output.setpoint(hover, m.time_boot_ms, (1, 1))[0])
                          if m.get_type() == "LOCAL_POSITION_NED" else None)
             lk.send(link.heartbeat_onboard())
             await asyncio.sleep(0.3)

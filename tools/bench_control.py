@@ -14,7 +14,9 @@ import time
 
 import numpy as np
 
-from offboard import closed_loop, mission, trajectory
+from offboard.sim import closed_loop
+from offboard.kernel import mission
+from offboard.kernel import trajectory
 from offboard.control import compiled, law
 from offboard.control.controller import Controller, Gains
 
@@ -68,13 +70,13 @@ def main() -> None:
         print(f"{label:<24}{median:>12.2f}{p99:>12.2f}")
     if args.no_sim:
         return
-    closed_loop.simulate(m, duration_s=1.0)          # warm the compiled closed-loop libraries
-    for label, kwargs in (("continuous, LSODA + exact Jacobian, compiled", {}),
-                          ("continuous, DOP853, compiled", {"method": "DOP853"}),
-                          ("sampled 250 Hz (zero-order hold), compiled", {"rate_hz": 250.0}),
-                          ("continuous, LSODA, interpreted", {"controller": slow})):
+    closed_loop.simulate_continuous(m, duration_s=1.0)          # warm the compiled closed-loop libraries
+    for label, run in (("continuous, LSODA + exact Jacobian, compiled", lambda: closed_loop.simulate_continuous(m)),
+                       ("continuous, DOP853, compiled", lambda: closed_loop.simulate_continuous(m, method="DOP853")),
+                       ("sampled 250 Hz (zero-order hold), compiled", lambda: closed_loop.simulate_sampled(m, 250.0)),
+                       ("continuous, LSODA, interpreted", lambda: closed_loop.simulate_continuous(m, controller=slow))):
         start = time.perf_counter()
-        result = closed_loop.simulate(m, **kwargs)
+        result = run()
         wall = time.perf_counter() - start
         keep = result.t_s >= result.t_s[-1] - 20.0
         rms = float(np.sqrt(np.mean(result.error_m[keep] ** 2)))

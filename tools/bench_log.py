@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.log import FlightLog, LinkHealth, LogSample
+from offboard.log.schema import LinkHealth, LogSample
+from offboard.log.writer import FlightLog
 
 
 def make_samples(count: int, rate_hz: float, rng: np.random.Generator) -> list[LogSample]:

@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-from offboard import mission as mission_mod
+from offboard.kernel import mission as mission_mod
+from sim_bridge import scenario
 from sim_bridge import wind as wind_mod
 from sim_bridge.plant import Plant, PlantParams
 
@@ -40,8 +41,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=15000, help="plant steps per case (15000 = 60 s)")
     steps = parser.parse_args().steps
     base = mission_mod.load(None)
-    params = PlantParams.from_mission(base)
-    winds = {name: wind_mod.from_mission(mission_mod.load(None, [f"wind.model={name}"]))
+    params = scenario.plant_params(base)
+    winds = {name: scenario.wind(mission_mod.load(None, [f"wind.model={name}"]))
              for name in ("constant", "sinusoidal", "dryden")}
     cases = [
         ("taut, constant wind", Plant(params), winds["constant"], None),

@@ -3,7 +3,7 @@
     .venv/bin/python tools/mission_reference.py
 """
 
-from offboard.mission import describe
+from offboard.kernel.mission import describe
 
 
 def main() -> None:

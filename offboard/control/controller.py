@@ -16,13 +16,11 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from offboard import mission as mission_mod
-from offboard.control import compiled, law
-from offboard.model import GRAVITY_M_S2
+from offboard.kernel import mission as mission_mod
+from offboard.control import compiled, double_integrator, law
+from offboard.kernel.model import GRAVITY_M_S2
 
 Array = NDArray[np.float64]
-GAIN_FIELDS: tuple[str, ...] = tuple(n for n in law.PARAM_NAMES if not n.startswith("inv_")
-                                     and n not in ("M", "m", "l", "g", "estimators")) + ("V_bar_1", "V_bar_2")
 
 
 @dataclass(frozen=True)
@@ -60,12 +58,9 @@ class Gains:
     @classmethod
     def from_mission(cls, mission: mission_mod.Mission) -> Gains:
         """The mission's controller section, with controller.model defaulting to the plant's values."""
-        c, belief = mission.controller, mission.controller.model
+        c, belief = mission.controller, mission_mod.belief_params(mission)
         values = {f.name: getattr(c, f.name) for f in dataclasses.fields(cls) if hasattr(c, f.name)}
-        return cls(**values,
-                   M=belief.vehicle_mass_kg or mission.vehicle.mass_kg,
-                   m=belief.load_mass_kg or mission.load.mass_kg,
-                   l=belief.cable_length_m or mission.load.cable_length_m)
+        return cls(**values, M=belief.M, m=belief.m, l=belief.l)
 
     def vector(self) -> Array:
         """The parameter vector in law.PARAM_NAMES order (1 / V_bar, 0 for inf)."""
@@ -76,9 +71,14 @@ class Gains:
         return np.array([float(values[name]) for name in law.PARAM_NAMES])
 
     @property
+    def ball_radii(self) -> tuple[float, float, float, float]:
+        """Radii of the closed balls the projection keeps (d_T, D_T, d_tau, D_tau) in (Definition 2), m/s^2."""
+        return self.d_hat_bound, self.D_hat_bound, self.d_hat_bound, self.D_hat_bound
+
+    @property
     def u_bar(self) -> float:
         """u_bar = kp sigma_p + kd sigma_d of Remark 7.2, m/s^2."""
-        return self.kp * self.sigma_p + self.kd * self.sigma_d
+        return double_integrator.u_bar(self.kp, self.sigma_p, self.kd, self.sigma_d)
 
 
 def jet_vector(jet: Array) -> Array:
@@ -135,8 +135,7 @@ class Controller:
         discrete-time counterpart of that invariance and keeps xi in the law's domain."""
         u, xi_dot = self.evaluate_into(z, xi, jet)
         nxt = np.asarray(xi, dtype=float) + dt * xi_dot
-        g = self.gains
-        for block, radius in enumerate((g.d_hat_bound, g.D_hat_bound, g.d_hat_bound, g.D_hat_bound)):
+        for block, radius in enumerate(self.gains.ball_radii):
             part = nxt[3 * block: 3 * block + 3]
             size = float(np.linalg.norm(part))
             if size > radius:
@@ -149,8 +148,3 @@ class Controller:
         if self._v6 is None:
             self._v6 = compiled.BufferedFunction(law.lyapunov_function())
         return float(self._v6(z, xi, jet_vector(jet), d, D, self._prm)[0][0])
-
-    def diagnostics(self, z: Array, xi: Array, jet: Array) -> dict[str, Array | float]:
-        """The canonical thrust T_3 of (62), ||T3d|| of (36) (>= epsilon in the domain) and x6 of (81)."""
-        out = law.diagnostics_function()(z, xi, jet_vector(jet), self._prm)
-        return {"T_3": float(out[0]), "T3d_norm": float(out[1]), "x6": np.asarray(out[2]).ravel()}

@@ -250,24 +250,6 @@ def law_function(printed_73c: bool = False) -> ca.Function:
 
 
 @lru_cache(maxsize=1)
-def diagnostics_function() -> ca.Function:
-    """Quantities for logs and checks at (z, xi, jet, prm): the canonical thrust T_3 (62) (the tension the
-    law asks for, divided by m, see (83)), ||T3d(x1, d_hat_T)|| of (36) and x6 of (81) (33 numbers)."""
-    s = build(False)
-    z, xi = ca.SX.sym("z", 12), ca.SX.sym("xi", 12)
-    jet, prm = ca.SX.sym("jet", 15), ca.SX.sym("prm", len(PARAM_NAMES))
-    canon = canonical_from_physical(z, jet, prm)
-    args = {**canon, "d_T": xi[0:3], "D_T": xi[3:6], "d_tau": xi[6:9], "D_tau": xi[9:12]}
-    x, pp = s.x, Params(s.prm)
-    t3d_norm = ca.norm_2(u_di(x["e"], x["nu"], pp.kp, pp.sigma_p, pp.kd, pp.sigma_d) + x["g0"] - x["d_T"])
-    inner = ca.Function("inner", [x[b] for b in X6_BLOCKS] + [s.prm], [s.T_3, t3d_norm])
-    T_3, norm = inner(*(args[b] for b in X6_BLOCKS), prm)
-    x6 = ca.vertcat(*(args[b] for b in X6_BLOCKS))
-    return ca.Function("diagnostics", [z, xi, jet, prm], [T_3, norm, x6], ["z", "xi", "jet", "prm"],
-                       ["T_3", "T3d_norm", "x6"])
-
-
-@lru_cache(maxsize=1)
 def lyapunov_function() -> ca.Function:
     """V_6 of (80) at x6 = f_{6,t}(z, xi) of (81) for the true disturbances (d, D): (z[12], xi[12], jet[15],
     d[3], D[3], prm) -> V6. Computable where the truth is known (a simulation, the SITL with constant winds)."""

@@ -10,19 +10,25 @@ returns in the acknowledgement's result_param2, else the stamp of the first stat
 acknowledgement. Every later t is the telemetry's own stamp minus that, so lockstep and real time run the
 same code, and the wall clock only judges staleness.
 
-The law runs once per state sample (a vehicle and a load state of the same stamp): u = u_cl(t, z, xi) of (82)
-held until the next sample (zero-order hold: nothing is sent in between) and xi integrated over the sample
-interval by the controller's step (the same discretisation as ``sim --rate``). Each setpoint carries the
-stamp of the telemetry it answers (time_boot_ms), which is what lets a lockstep bridge advance.
+The law runs once per state sample (a vehicle and a load state of the same stamp), as one period of
+:class:`offboard.control.period.ControlPeriod` (the code ``sim --rate`` runs): u = u_cl(t, z, xi) of (82) held
+until the next sample (zero-order hold: nothing is sent in between) and xi integrated over the sample interval
+(at t = 0 the nominal period 1/link.rate_hz). Each setpoint carries the stamp of the telemetry it answers
+(time_boot_ms), which is what lets a lockstep bridge advance.
+
+Before t = 0 every sample is answered with the equilibrium input (7b). The OFFBOARD acknowledgement is taken
+as it arrives, in order with the telemetry (not when the coroutine that sent the command resumes): the bridge
+sends it before the telemetry of t = 0, so the sample of t = 0 is always the law's and two lockstep flights of
+a mission are identical.
 
 Failsafes (exit 3, the law stopped, HOLD commanded, the log and metrics written):
 - no fresh vehicle or load state for ``link.telemetry_timeout_s`` of wall time (in lockstep, where the wall
   clock is not the flight's, for max(telemetry_timeout_s, autopilot.lockstep_timeout_s));
 - the state or an estimate outside the controller's domain;
 - the autopilot leaving OFFBOARD, or disarming, by itself.
-A telemetry gap (the ``telemetry_gaps`` metric) is two consecutive state samples whose stamps lie more than
-``link.telemetry_timeout_s`` apart: a hole in the autopilot's own record of the flight, which the log shows
-and `review` recomputes; staleness on the wall clock is the failsafe above.
+A telemetry gap (the ``telemetry_gaps`` metric) is two consecutive state samples of the flight (t >= 0) whose
+stamps lie more than ``link.telemetry_timeout_s`` apart: a hole in the autopilot's own record of the flight,
+which the log shows and `review` recomputes; staleness on the wall clock is the failsafe above.
 A predicted cable tension (5) below ``link.tension_warn_n``, with the winds the estimates imply, is a
 warning in the log and on the terminal, not a failsafe.
 """
@@ -30,40 +36,72 @@ warning in the log and on the terminal, not a failsafe.
 from __future__ import annotations
 
 import asyncio
+import enum
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard import console, link, preflight
-from offboard import mission as mission_mod
-from offboard.closed_loop import domain_reason
+from offboard import console
 from offboard.control.controller import Controller
-from offboard.flatness import equilibrium
-from offboard.frames import enu_to_ned
-from offboard.log import FAILSAFE_PREFIX, FlightLog, LinkHealth, LogError, LogSample
+from offboard.control.flatness import equilibrium
+from offboard.control.period import ControlPeriod, OutOfDomain
+from offboard.fly import link
+from offboard.kernel import frames
+from offboard.kernel import mission as mission_mod
+from offboard.kernel.errors import EXIT_ERROR, EXIT_FAILSAFE, SlungloadError
+from offboard.kernel.mavlink import px4, telemetry
+from offboard.kernel.mavlink.setpoints import OutputMode, Sent, output_mode
+from offboard.kernel.model import Params, disturbances, tension
+from offboard.kernel.trajectory import from_mission as trajectory_from_mission
+from offboard.kernel.trajectory import path_points
+from offboard.log.schema import FAILSAFE_PREFIX, LinkHealth, LogError, LogSample
+from offboard.log.writer import FlightLog
 from offboard.metrics import MetricsError, compute_metrics
-from offboard.model import Params, disturbances, tension
-from offboard.trajectory import from_mission as trajectory_from_mission
-from offboard.trajectory import path_points
 
 PRESTREAM_S = 0.5
 LAND_TIMEOUT_S = 120.0
 STATE_MESSAGES = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
 LOAD_MESSAGES = (mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_WINCH_STATUS)
-PX4_OFFBOARD = (link.PX4_MAIN_OFFBOARD, 0)
+HOLD_PARAMS = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *px4.MODE_HOLD)
+LAND_PARAMS = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *px4.MODE_LAND)
 
 
-class FlightError(RuntimeError):
+class FlightError(SlungloadError):
     """A step of the flight failed; ``exit_code`` 1 before take-off (nothing flew), 3 for an in-flight failsafe."""
 
     def __init__(self, reason: str, exit_code: int) -> None:
         super().__init__(reason)
         self.reason, self.exit_code = reason, exit_code
+
+
+class HandBack(enum.Enum):
+    """How a flight gives the vehicle back: HOLD then disarm (the SITL), or LAND and wait for the disarm (a real
+    autopilot; after a failsafe a real vehicle only holds, and the pilot takes over)."""
+
+    HOLD_AND_DISARM = "hold_and_disarm"
+    LAND = "land"
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """What is known of the simulated world during a SITL flight: the true disturbances (d, D) of (11) where the
+    winds are constant (else None), and the true cable tension, which the bridge reports in WINCH_STATUS."""
+
+    d: np.ndarray | None
+    D: np.ndarray | None
+
+    @classmethod
+    def of_sitl(cls, m: mission_mod.Mission) -> GroundTruth:
+        """The truth of the bridge flying mission m."""
+        if m.wind.model != "constant":
+            return cls(None, None)
+        d, D = disturbances(mission_mod.plant_params(m), m.wind.load_force_n, m.wind.vehicle_force_n)
+        return cls(d, D)
 
 
 @dataclass(frozen=True)
@@ -80,8 +118,7 @@ class FlightResult:
 class _Sample:
     """The latest state of one body: ENU position and velocity, its stamp (ms) and the wall time it arrived."""
 
-    position_m: np.ndarray
-    velocity_m_s: np.ndarray
+    state: frames.BodyState
     stamp_ms: int
     wall_s: float
 
@@ -96,31 +133,31 @@ class _Telemetry:
     last_fresh_wall_s: float = field(default_factory=time.monotonic)
 
 
-def ground_truth(m: mission_mod.Mission) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """(d_true, D_true) of (11) for a SITL flight of constant winds (the bridge flies the same mission)."""
-    if m.wind.model != "constant":
-        return None, None
-    return disturbances(preflight.plant_params(m), m.wind.load_force_n, m.wind.vehicle_force_n)
-
-
 class Flight:
-    """One mission flown over a link (and optionally a second link for the load's state)."""
+    """One mission flown over a link (and optionally a second link for the load's state).
+
+    ``stale_after_s``: wall time without a fresh state before the failsafe (default ``link.telemetry_timeout_s``);
+    ``truth``: what is known of the simulated world (None on a real vehicle); ``hand_back``: how the flight ends.
+    """
 
     def __init__(self, m: mission_mod.Mission, vehicle_link: link.Link, load_link: link.Link | None,
-                 log: FlightLog, *, lockstep: bool, sitl: bool, quiet: bool = False) -> None:
+                 log: FlightLog, *, hand_back: HandBack, truth: GroundTruth | None = None,
+                 stale_after_s: float | None = None, quiet: bool = False) -> None:
         self.m, self.link, self.load_link, self.log = m, vehicle_link, load_link, log
-        self.lockstep, self.sitl = lockstep, sitl
+        self.hand_back, self.truth = hand_back, truth
         self.traj = trajectory_from_mission(m.trajectory)
         self.ctrl = Controller.from_mission(m)
-        self.belief: Params = preflight.controller_params(m)
-        self.decoder = link.Decoder(m.link.target_system, m.link.target_component, m.link.load_system,
-                                    m.link.load_component)
-        self.d_true, self.D_true = ground_truth(m) if sitl else (None, None)
+        self.control = ControlPeriod(self.ctrl, self.traj)
+        self.output: OutputMode = output_mode(m)
+        self.belief: Params = mission_mod.belief_params(m)
+        self.decoder = telemetry.Decoder(m.link.target_system, m.link.target_component, m.link.load_system,
+                                         m.link.load_component)
         self.tm = _Telemetry()
-        self.xi = np.zeros(12)
         self.t0_ms: int | None = None
-        self.offboard_acked = False
+        self.offboard_requested = False          # OFFBOARD commanded, not yet acknowledged
+        self.started = False                     # OFFBOARD acknowledged
         self.last_stamp_ms = -1
+        self.last_flight_stamp_ms: int | None = None
         self.dt_s = 1.0 / m.link.rate_hz
         self.u_prestream = equilibrium(self.traj, self.belief, np.zeros(3), np.zeros(3), 0.0)[1]
         self.setpoints_sent = 0
@@ -130,40 +167,45 @@ class Flight:
         self.progress = console.Progress(m.sim.duration_s, quiet)
         self._last_loop_wall: float | None = None
         self._tension_warned = False
-        staleness = m.link.telemetry_timeout_s
-        self.stale_after_s = max(staleness, m.autopilot.lockstep_timeout_s) if lockstep else staleness
+        self.stale_after_s = m.link.telemetry_timeout_s if stale_after_s is None else stale_after_s
 
     # ---- telemetry --------------------------------------------------------------------------------------------
     def on_message(self, msg: mavlink.MAVLink_message) -> None:
         """Every message of either link: state, cable, heartbeat and status events."""
         event = self.decoder.decode(msg)
         now = time.monotonic()
-        if isinstance(event, link.Odometry):
-            sample = _Sample(event.state.position_m, event.state.velocity_m_s, event.time_boot_ms, now)
+        if isinstance(event, telemetry.Odometry):
+            sample = _Sample(event.state, event.time_boot_ms, now)
             if event.body == "vehicle":
                 self.tm.vehicle = sample
             else:
                 self.tm.load = sample
-            self._maybe_control(now)
-        elif isinstance(event, link.Cable):
+            self._on_state(now)
+        elif isinstance(event, telemetry.Cable):
             self.tm.tension_n = event.tension_n
-        elif isinstance(event, link.Heartbeat) and (event.system, event.component) == (
+        elif isinstance(event, telemetry.Heartbeat) and (event.system, event.component) == (
                 self.m.link.target_system, self.m.link.target_component):
             self._on_heartbeat(event)
-        elif isinstance(event, link.StatusText):
+        elif isinstance(event, telemetry.CommandAck) and self._is_offboard_ack(event):
+            self.on_offboard_ack(event.result_param2 if event.result_param2 > 0 else None)
+        elif isinstance(event, telemetry.StatusText):
             self.log.event(self.now_t(), "warning" if event.severity <= mavlink.MAV_SEVERITY_WARNING else "info",
                            f"autopilot: {event.text}")
 
-    def _on_heartbeat(self, hb: link.Heartbeat) -> None:
+    def _on_heartbeat(self, hb: telemetry.Heartbeat) -> None:
         if hb.armed != self.tm.armed:
             self.log.event(self.now_t(), "info", "armed" if hb.armed else "disarmed")
         if hb.px4_mode != self.tm.mode:
-            self.log.event(self.now_t(), "info", f"mode {px4_mode_name(hb.px4_mode)}")
+            self.log.event(self.now_t(), "info", f"mode {px4.mode_name(hb.px4_mode)}")
         self.tm.armed, self.tm.mode = hb.armed, hb.px4_mode
         flying = self.t0_ms is not None and not self.finished.done()
-        if flying and (hb.px4_mode != PX4_OFFBOARD or not hb.armed):
-            self.abort(f"the autopilot left OFFBOARD (now {px4_mode_name(hb.px4_mode)}, "
+        if flying and (hb.px4_mode != px4.MODE_OFFBOARD or not hb.armed):
+            self.abort(f"the autopilot left OFFBOARD (now {px4.mode_name(hb.px4_mode)}, "
                        f"{'armed' if hb.armed else 'disarmed'})")
+
+    def _is_offboard_ack(self, ack: telemetry.CommandAck) -> bool:
+        return (self.offboard_requested and ack.accepted and ack.command == mavlink.MAV_CMD_DO_SET_MODE
+                and (ack.system, ack.component) == (self.m.link.target_system, self.m.link.target_component))
 
     def now_t(self) -> float | None:
         """Flight time of the latest vehicle state (None before t = 0), for events."""
@@ -172,54 +214,59 @@ class Flight:
         return max(0.0, (self.tm.vehicle.stamp_ms - self.t0_ms) * 1e-3)
 
     # ---- the control loop --------------------------------------------------------------------------------------
-    def _maybe_control(self, now: float) -> None:
+    def _on_state(self, now: float) -> None:
+        """A new vehicle or load state: answer the sample once both bodies have one of the same stamp."""
         v, ld = self.tm.vehicle, self.tm.load
         if v is None or ld is None or v.stamp_ms <= self.last_stamp_ms:
             return
         if self.load_link is None and ld.stamp_ms < v.stamp_ms:
             return  # one link, one clock: wait for the load's state of this stamp
-        if self.last_stamp_ms >= 0:
-            interval = (v.stamp_ms - self.last_stamp_ms) * 1e-3
-            if interval > self.m.link.telemetry_timeout_s:
-                self.gaps += 1
-            self.dt_s = interval
         self.last_stamp_ms = v.stamp_ms
         self.tm.last_fresh_wall_s = now
-        if self.finished.done():
-            return
-        if self.offboard_acked and self.t0_ms is None:
+        if not self.finished.done():
+            self._answer(v, ld, now)
+
+    def _answer(self, v: _Sample, ld: _Sample, now: float) -> None:
+        """The setpoint for the paired sample: the equilibrium input before t = 0, the law from t = 0 on."""
+        if self.started and self.t0_ms is None:
             self.t0_ms = v.stamp_ms
         if self.t0_ms is None or v.stamp_ms < self.t0_ms:
             self._send_force(self.u_prestream, v.stamp_ms)
             return
+        if self.last_flight_stamp_ms is not None:
+            interval = (v.stamp_ms - self.last_flight_stamp_ms) * 1e-3
+            if interval > self.m.link.telemetry_timeout_s:
+                self.gaps += 1
+            self.dt_s = interval
+        self.last_flight_stamp_ms = v.stamp_ms
         self._control(v, ld, now)
 
     def _control(self, v: _Sample, ld: _Sample, now: float) -> None:
         t = (v.stamp_ms - self.t0_ms) * 1e-3
-        z = np.concatenate([ld.position_m, v.position_m, ld.velocity_m_s, v.velocity_m_s])
-        reason = domain_reason(self.ctrl, np.concatenate([z, self.xi]))
-        if reason is not None:
-            self.abort(f"t = {t:.3f} s: {reason}")
+        z = frames.slung_state(ld.state, v.state)
+        try:
+            period = self.control(t, z, self.dt_s)
+        except OutOfDomain as exc:
+            self.abort(str(exc))
             return
-        jet = self.traj.jet(t, 4)
-        xi = self.xi
-        u, self.xi = self.ctrl.step(z, xi, jet, self.dt_s)
-        sent = self._send_force(u, v.stamp_ms)
-        period = None if self._last_loop_wall is None else now - self._last_loop_wall
+        sent = self._send_force(period.u, v.stamp_ms)
+        loop_period = None if self._last_loop_wall is None else now - self._last_loop_wall
         self._last_loop_wall = now
-        predicted = self._predicted_tension(z, u, xi)
+        predicted = self._predicted_tension(z, period.u, period.xi)
+        truth = self.truth
+        true_tension = self.tm.tension_n if truth is not None else None
+        known = truth is not None and truth.d is not None
         self.log.record(LogSample(
-            t=t, z=z, p_star=jet, u_enu=u, xi=xi, setpoint_ned=sent[0], thrust_body_frd=sent[1],
-            d_true=self.d_true, D_true=self.D_true,
-            tension_true=self.tm.tension_n if self.sitl else None,
-            slack_true=(self.tm.tension_n <= 0) if self.sitl and self.tm.tension_n is not None else None,
-            tension_predicted=predicted,
-            v6=None if self.d_true is None else self.ctrl.lyapunov(z, xi, jet, self.d_true, self.D_true),
+            t=t, z=z, p_star=period.jet, u_enu=period.u, xi=period.xi, setpoint_ned=sent.setpoint_ned,
+            thrust_body_frd=sent.thrust_body_frd, d_true=truth.d if known else None,
+            D_true=truth.D if known else None, tension_true=true_tension,
+            slack_true=None if true_tension is None else true_tension <= 0, tension_predicted=predicted,
+            v6=self.ctrl.lyapunov(z, period.xi, period.jet, truth.d, truth.D) if known else None,
             link=LinkHealth(rx=self.link.stats.rx, tx=self.link.stats.tx, setpoints_sent=self.setpoints_sent,
                             telemetry_gaps=self.gaps, drops=self.link.stats.drops,
-                            telemetry_age_s=now - v.wall_s, loop_period_s=period, failsafe=None)))
-        error = float(np.linalg.norm(z[0:3] - jet[0]))
-        self.progress.update(t, error, tension=self.tm.tension_n if self.sitl else predicted,
+                            telemetry_age_s=now - v.wall_s, loop_period_s=loop_period, failsafe=None)))
+        error = float(np.linalg.norm(z[0:3] - period.jet[0]))
+        self.progress.update(t, error, tension=predicted if true_tension is None else true_tension,
                              rx=float(self.link.stats.rx))
         if t >= self.m.sim.duration_s - 1e-9:
             self.finish()
@@ -236,16 +283,16 @@ class Flight:
                                                      f"link.tension_warn_n = {self.m.link.tension_warn_n} N")
         return predicted
 
-    def _send_force(self, u: np.ndarray, stamp_ms: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Send the force as the mission's output mode; returns (what went on the wire in NED, thrust_body)."""
-        m = self.m
-        msg = link.setpoint(m.vehicle.output, u, m.vehicle, m.autopilot.accel_mass_kg, stamp_ms,
-                            m.link.target_system, m.link.target_component)
+    def _send_force(self, u: np.ndarray, stamp_ms: int) -> Sent:
+        """Send the force in the mission's output mode; returns what went on the wire."""
+        msg, sent = self.output.setpoint(u, stamp_ms, (self.m.link.target_system, self.m.link.target_component))
         self.link.send(msg)
         self.setpoints_sent += 1
-        if m.vehicle.output == "thrust_body":
-            return enu_to_ned(u), np.asarray(msg.thrust_body, dtype=float)
-        return np.array([msg.afx, msg.afy, msg.afz]), None
+        return sent
+
+    def on_offboard_ack(self, t0_ms: int | None) -> None:
+        """OFFBOARD acknowledged: t = 0 is t0_ms (the bridge's result_param2), else the next sample's stamp."""
+        self.offboard_requested, self.started, self.t0_ms = False, True, t0_ms
 
     def abort(self, reason: str) -> None:
         """A failsafe: stop the law (nothing more is sent) and let the flight's coroutine command HOLD."""
@@ -266,14 +313,13 @@ class Flight:
                 self.abort(f"no fresh vehicle or load state for {self.stale_after_s:g} s")
 
     # ---- the sequence ------------------------------------------------------------------------------------------
-    async def command(self, what: str, command: int, *params: float) -> link.CommandAck:
+    async def command(self, what: str, command: int, *params: float) -> telemetry.CommandAck:
         m = self.m
         try:
             ack = await self.link.command_long(m.link.target_system, m.link.target_component, command, *params)
         except link.CommandTimeout:
-            raise FlightError(f"{what}: no COMMAND_ACK from the autopilot", 1) from None
-        self.log.event(self.now_t(), "info" if ack.accepted else "error",
-                       f"{what}: {result_name(ack.result)}")
+            raise FlightError(f"{what}: no COMMAND_ACK from the autopilot", EXIT_ERROR) from None
+        self.log.event(self.now_t(), "info" if ack.accepted else "error", f"{what}: {px4.result_name(ack.result)}")
         return ack
 
     async def run(self) -> None:
@@ -288,15 +334,14 @@ class Flight:
         await asyncio.sleep(PRESTREAM_S)  # the setpoint stream (>= 2 Hz) must flow before arming and OFFBOARD
         ack = await self.command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         if not ack.accepted:
-            raise FlightError(f"arming refused ({result_name(ack.result)})", 1)
+            raise FlightError(f"arming refused ({px4.result_name(ack.result)})", EXIT_ERROR)
+        self.offboard_requested = True
         ack = await self.command("OFFBOARD", mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                 link.PX4_MAIN_OFFBOARD, 0)
+                                 *px4.MODE_OFFBOARD)
         if not ack.accepted:
+            self.offboard_requested = False
             await self.command("disarm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
-            raise FlightError(f"OFFBOARD refused ({result_name(ack.result)})", 1)
-        if ack.result_param2 > 0:
-            self.t0_ms = ack.result_param2
-        self.offboard_acked = True
+            raise FlightError(f"OFFBOARD refused ({px4.result_name(ack.result)})", EXIT_ERROR)
         self.log.event(0.0, "info", "OFFBOARD acknowledged: t = 0")
         watchdog = asyncio.create_task(self.watchdog())
         try:
@@ -307,8 +352,8 @@ class Flight:
         await self._end()
 
     async def _end(self) -> None:
-        """Hand the vehicle back: HOLD; in the SITL then disarm; on a real autopilot LAND and disarm when down.
-        A step that fails here is logged and reported, but does not hide why the flight ended."""
+        """Hand the vehicle back (see :class:`HandBack`). A step that fails here is logged and reported, but does
+        not hide why the flight ended."""
         try:
             await self._hand_back()
         except FlightError as exc:
@@ -316,23 +361,20 @@ class Flight:
             print(f"warning: {exc.reason}", file=sys.stderr)
 
     async def _hand_back(self) -> None:
-        hold = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LOITER)
-        if self.sitl or self.failsafe:
-            await self.command("HOLD", mavlink.MAV_CMD_DO_SET_MODE, *hold)
-        if not self.sitl:
-            if self.failsafe:
-                return  # a real vehicle in trouble holds; the pilot takes over
-            land = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LAND)
-            await self.command("LAND", mavlink.MAV_CMD_DO_SET_MODE, *land)
+        if self.hand_back is HandBack.HOLD_AND_DISARM:
+            await self.command("HOLD", mavlink.MAV_CMD_DO_SET_MODE, *HOLD_PARAMS)
+            await self.command("disarm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, px4.FORCE_DISARM_MAGIC)
+        elif self.failsafe:
+            await self.command("HOLD", mavlink.MAV_CMD_DO_SET_MODE, *HOLD_PARAMS)  # the pilot takes over
+        else:
+            await self.command("LAND", mavlink.MAV_CMD_DO_SET_MODE, *LAND_PARAMS)
             await self._wait(lambda: not self.tm.armed, LAND_TIMEOUT_S, "the vehicle did not land and disarm")
-            return
-        await self.command("disarm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, link.FORCE_DISARM_MAGIC)
 
     def send_hold(self) -> None:
         """HOLD, once and without waiting for the acknowledgement (on the way out)."""
         self.link.send(mavlink.MAVLink_command_long_message(
             self.m.link.target_system, self.m.link.target_component, mavlink.MAV_CMD_DO_SET_MODE, 0,
-            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LOITER, 0, 0, 0, 0))
+            *HOLD_PARAMS, 0, 0, 0, 0))
 
     async def _request_rates(self) -> None:
         m = self.m
@@ -347,15 +389,15 @@ class Flight:
                                                  interval_us)
                 if not ack.accepted:
                     self.log.event(None, "warning", f"message {msg_id} at {m.link.rate_hz:g} Hz: "
-                                                    f"{result_name(ack.result)}")
+                                                    f"{px4.result_name(ack.result)}")
             except link.CommandTimeout:
                 self.log.event(None, "warning", f"no answer to SET_MESSAGE_INTERVAL of message {msg_id}")
 
-    async def _wait(self, ready: Any, timeout_s: float, what: str) -> None:
+    async def _wait(self, ready: Callable[[], bool], timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
         while not ready():
             if time.monotonic() > deadline:
-                raise FlightError(f"{what} within {timeout_s:g} s", 1)
+                raise FlightError(f"{what} within {timeout_s:g} s", EXIT_ERROR)
             await asyncio.sleep(0.01)
 
     async def heartbeat(self) -> None:
@@ -366,22 +408,12 @@ class Flight:
             await asyncio.sleep(1.0)
 
 
-def px4_mode_name(mode: tuple[int, int] | None) -> str:
-    names = {PX4_OFFBOARD: "OFFBOARD", (link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LOITER): "HOLD",
-             (link.PX4_MAIN_AUTO, link.PX4_SUB_AUTO_LAND): "LAND"}
-    return "unknown" if mode is None else names.get(mode, f"{mode[0]}/{mode[1]}")
-
-
-def result_name(result: int) -> str:
-    entry = mavlink.enums["MAV_RESULT"].get(result)
-    return entry.name.removeprefix("MAV_RESULT_").lower() if entry else str(result)
-
-
 async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, log_path: Path,
-              lockstep: bool = False, sitl: bool = False, quiet: bool = False,
+              hand_back: HandBack = HandBack.LAND, truth: GroundTruth | None = None,
+              stale_after_s: float | None = None, quiet: bool = False,
               opened: link.Link | None = None) -> FlightResult:
-    """Fly a validated mission against the autopilot at url; always writes the log and the metrics, and the
-    raw MAVLink stream beside the log as a .tlog."""
+    """Fly a validated mission against the autopilot at url (or on the link ``opened``); always writes the log
+    and the metrics, and the raw MAVLink stream beside the log as a .tlog. See :class:`Flight` for the rest."""
     vehicle_link = opened or await link.Link.open(url, m.link.system_id, m.link.component_id)
     load_link = await link.Link.open(load_url, m.link.system_id, m.link.component_id) if load_url else None
     path = path_points(trajectory_from_mission(m.trajectory), m.sim.duration_s)
@@ -391,13 +423,14 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
         channel.recorder = tlog.write
     exit_code, failsafe = 0, None
     try:
-        flight = Flight(m, vehicle_link, load_link, log, lockstep=lockstep, sitl=sitl, quiet=quiet)
+        flight = Flight(m, vehicle_link, load_link, log, hand_back=hand_back, truth=truth,
+                        stale_after_s=stale_after_s, quiet=quiet)
         unsubscribe = [c.subscribe(flight.on_message) for c in filter(None, (vehicle_link, load_link))]
         beat = asyncio.create_task(flight.heartbeat())
         try:
             await flight.run()
             failsafe = flight.failsafe
-            exit_code = 3 if failsafe else 0
+            exit_code = EXIT_FAILSAFE if failsafe else 0
         except asyncio.CancelledError:  # Ctrl-C: the log is closed below; ask the vehicle to hold
             log.event(flight.now_t(), "error", "interrupted: HOLD sent")
             flight.send_hold()

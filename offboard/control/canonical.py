@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from offboard.model import E3, Params, split
+from offboard.kernel.model import E3, Params, split
 
 Array = NDArray[np.float64]
 

@@ -14,8 +14,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize_scalar
 
-from offboard.model import E3, Params
-from offboard.trajectory import Trajectory, horizon
+from offboard.kernel.model import E3, Params
+from offboard.kernel.trajectory import Trajectory, horizon
 
 Array = NDArray[np.float64]
 

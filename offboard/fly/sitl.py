@@ -1,4 +1,6 @@
-"""`fly --sitl` and `sitl`: the SITL bridge as its own process on loopback, and the app flying against it.
+"""`fly --sitl` and `sitl`: the SITL bridge as its own process, and the app flying against it on loopback.
+
+The app never loads the emulator: the bridge is always a child process (``python -m sim_bridge``).
 
 The app listens on a free loopback port (``udpin:127.0.0.1:0``); the bridge is started with
 ``--connect udpout:127.0.0.1:PORT`` and the same mission file and ``--set`` overrides, so both processes fly
@@ -10,26 +12,37 @@ from __future__ import annotations
 
 import asyncio
 import json
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
-from offboard import app, link
-from offboard import mission as mission_mod
+from offboard.fly import app, link
+from offboard.kernel import mission as mission_mod
+from offboard.kernel.errors import BadInput
 
 BRIDGE_START_TIMEOUT_S = 60.0
 
 
-class SitlError(RuntimeError):
+class SitlError(BadInput):
     """The bridge could not be started."""
+
+
+def bridge_command(mission_path: str | None, overrides: list[str], *, listen: str | None = None,
+                   connect: str | None = None, lockstep: bool) -> list[str]:
+    """The command line of ``python -m sim_bridge`` flying the same mission file and overrides."""
+    args = [sys.executable, "-m", "sim_bridge", *([mission_path] if mission_path else [])]
+    args += ["--listen", listen] if listen else ["--connect", str(connect)]
+    args.append("--lockstep" if lockstep else "--realtime")
+    for assignment in overrides:
+        args += ["--set", assignment]
+    return args
 
 
 async def start_bridge(mission_path: str | None, overrides: list[str], port: int, lockstep: bool,
                        stderr_path: Path) -> asyncio.subprocess.Process:
     """Start ``python -m sim_bridge`` sending to 127.0.0.1:port; return once it is bound."""
-    args = [sys.executable, "-m", "sim_bridge", *([mission_path] if mission_path else []),
-            "--connect", f"udpout:127.0.0.1:{port}", "--lockstep" if lockstep else "--realtime"]
-    for assignment in overrides:
-        args += ["--set", assignment]
+    args = bridge_command(mission_path, overrides, connect=f"udpout:127.0.0.1:{port}", lockstep=lockstep)
     stderr_path.parent.mkdir(parents=True, exist_ok=True)
     with open(stderr_path, "wb") as err:
         process = await asyncio.create_subprocess_exec(*args, stdout=asyncio.subprocess.PIPE, stderr=err)
@@ -65,7 +78,10 @@ async def fly_in_sitl(m: mission_mod.Mission, mission_path: str | None, override
         vehicle_link.close()
         raise
     try:
-        return await app.fly(m, "", log_path=log_path, lockstep=lockstep, sitl=True, quiet=quiet,
+        # In lockstep the wall clock is not the flight's: staleness is judged against the bridge's run-on.
+        stale = max(m.link.telemetry_timeout_s, m.autopilot.lockstep_timeout_s) if lockstep else None
+        return await app.fly(m, "", log_path=log_path, hand_back=app.HandBack.HOLD_AND_DISARM,
+                             truth=app.GroundTruth.of_sitl(m), stale_after_s=stale, quiet=quiet,
                              opened=vehicle_link)
     finally:
         await stop_bridge(process)
@@ -73,24 +89,13 @@ async def fly_in_sitl(m: mission_mod.Mission, mission_path: str | None, override
             stderr_path.unlink()
 
 
-async def serve_alone(m: mission_mod.Mission, listen: str | None, connect: str | None, lockstep: bool) -> int:
-    """`slungload sitl`: the bridge in this process until Ctrl-C."""
-    from sim_bridge.server import print_ready, serve
-
-    ready = print_ready({"remote": connect, "lockstep": lockstep, "system_id": m.autopilot.system_id,
-                         "load_component_id": m.autopilot.load_component_id})
-    summary = await serve(m, listen, connect, lockstep, None, ready)
-    print(json.dumps(summary), flush=True)
-    return 0
-
-
-def summary_figure(log_path: Path) -> Path | None:
-    """The one-page review figure beside a flight log (None when the log has no flight in it)."""
-    from offboard import review
-    from offboard.log import LogError
-
+def serve_alone(mission_path: str | None, overrides: list[str], listen: str | None, connect: str | None,
+                lockstep: bool) -> int:
+    """`slungload sitl`: the bridge in the foreground (its output on this terminal) until Ctrl-C; its exit code."""
+    args = bridge_command(mission_path, overrides, listen=listen, connect=connect, lockstep=lockstep)
+    process = subprocess.Popen(args)
     try:
-        data = review.load(log_path)
-        return review.summary(data, log_path.with_suffix(".png"))
-    except (LogError, ValueError):
-        return None
+        return process.wait()
+    except KeyboardInterrupt:  # pass it on: a SIGINT sent to this process alone did not reach the bridge
+        process.send_signal(signal.SIGINT)
+        return process.wait()

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline, make_interp_spline
 
-from offboard import mission as mission_mod
+from offboard.kernel import mission as mission_mod
 
 Array = NDArray[np.float64]
 MAX_ORDER = 5
@@ -165,7 +165,7 @@ class Waypoints:
         return _shape(out, np.ndim(t) == 0)
 
 
-def from_mission(cfg: mission_mod.Trajectory) -> Trajectory:
+def from_mission(cfg: mission_mod.TrajectoryConfig) -> Trajectory:
     """The desired load trajectory a mission's [trajectory] section describes."""
     center = np.asarray(cfg.center_m, dtype=float)
     tilt = rotation(1, np.radians(cfg.tilt_deg[0])) @ rotation(2, np.radians(cfg.tilt_deg[1]))

@@ -51,29 +51,22 @@ import os
 import platform
 import subprocess
 import time
-from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 from numpy.typing import NDArray
 
 from offboard import __version__
-from offboard.metrics import FlightSamples, LinkSamples
+from offboard.log import scene
+from offboard.log.schema import (CHANNELS, LEVELS, LOG_FORMAT_VERSION, XI_LAYOUT, Columns, LogError, LogSample,
+                                 samples_from_columns)
+from offboard.metrics import FlightSamples
 
 Array = NDArray[np.float64]
-
-LOG_FORMAT_VERSION = "1"
-XI_LAYOUT = "d_T[0:3], D_T[3:6], d_tau[6:9], D_tau[9:12]"
-# A /log event "failsafe: REASON" carries the reason a flight was aborted (review reads it back).
-FAILSAFE_PREFIX = "failsafe: "
-LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 DEFAULT_CHUNK_SIZE = 64 * 1024
 DEFAULT_CHUNK_PERIOD_S = 0.5
 DEFAULT_VIZ_RATE_HZ = 50.0
@@ -81,206 +74,6 @@ PATH_PERIOD_S = 1.0
 # No attachment index: this log has no attachments, and an empty group's summary offset is flagged by checkers.
 INDEX_TYPES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA
 
-
-class LogError(RuntimeError):
-    """A flight log that cannot be written or read as this module defines it."""
-
-
-# --------------------------------------------------------------------------------------------- schemas
-
-def _vec(description: str, size: int = 3) -> dict[str, Any]:
-    return {"type": "array", "items": {"type": "number"}, "minItems": size, "maxItems": size,
-            "description": description}
-
-
-def _opt_vec(description: str) -> dict[str, Any]:
-    return {"oneOf": [_vec(description), {"type": "null"}], "description": description}
-
-
-def _opt_num(description: str) -> dict[str, Any]:
-    return {"type": ["number", "null"], "description": description}
-
-
-def _obj(title: str, description: str, properties: dict[str, Any], required: list[str] | None = None) -> dict[str, Any]:
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "description": description,
-            "type": "object", "properties": properties, "required": required or list(properties)}
-
-
-_TIME = {"type": "object", "title": "time", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                                          "nsec": {"type": "integer", "minimum": 0}}}
-_XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
-_POSE = {"type": "object", "properties": {"position": _XYZ, "orientation": _QUAT}}
-_ARRAY = {"type": "array"}
-
-FRAME_TRANSFORMS = _obj("foxglove.FrameTransforms", "Transforms between coordinate frames", {
-    "transforms": {"type": "array", "items": {"type": "object", "title": "foxglove.FrameTransform", "properties": {
-        "timestamp": _TIME, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
-        "translation": _XYZ, "rotation": _QUAT}}}})
-
-SCENE_UPDATE = _obj("foxglove.SceneUpdate", "An update to the entities of a 3-D scene", {
-    "deletions": _ARRAY,
-    "entities": {"type": "array", "items": {"type": "object", "title": "foxglove.SceneEntity", "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"}, "lifetime": _TIME,
-        "frame_locked": {"type": "boolean"}, "metadata": _ARRAY, "arrows": _ARRAY, "cubes": _ARRAY,
-        "spheres": {"type": "array", "items": {"type": "object", "title": "foxglove.SpherePrimitive",
-                                               "properties": {"pose": _POSE, "size": _XYZ, "color": _COLOR}}},
-        "cylinders": _ARRAY,
-        "lines": {"type": "array", "items": {"type": "object", "title": "foxglove.LinePrimitive", "properties": {
-            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
-            "pose": _POSE, "thickness": {"type": "number"}, "scale_invariant": {"type": "boolean"},
-            "points": {"type": "array", "items": _XYZ}, "color": _COLOR, "colors": _ARRAY,
-            "indices": _ARRAY}}},
-        "triangles": _ARRAY, "texts": _ARRAY, "models": _ARRAY}}}})
-
-LOG = _obj("foxglove.Log", "A log message", {
-    "timestamp": _TIME,
-    "level": {"type": "integer", "description": "0 UNKNOWN, 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL"},
-    "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
-    "line": {"type": "integer", "minimum": 0}})
-
-_T = {"type": "number", "description": "flight time, s (t = 0 at OFFBOARD)"}
-
-STATE = _obj("slungload.State", "The paper's state z = (p, P, v, V), ENU, SI", {
-    "t": _T, "wall_s": {"type": "number", "description": "wall-clock seconds since the log was opened"},
-    "p": _vec("load position, m"), "P": _vec("vehicle position, m"),
-    "v": _vec("load velocity, m/s"), "V": _vec("vehicle velocity, m/s")})
-
-DESIRED = _obj("slungload.Desired", "The desired load trajectory and the derivatives the controller used, ENU", {
-    "t": _T, "p_star": _vec("p_*, m"),
-    "jet": {"type": "array", "items": _vec("row k: the k-th derivative of p_*, m/s^k"),
-            "description": "(p_*, p_*', p_*'', ...)"}})
-
-CONTROL = _obj("slungload.Control", "The controller's force and the setpoint as sent", {
-    "t": _T, "u_enu_n": _vec("force u of (82) on the vehicle, ENU, N"),
-    "output": {"type": "string", "description": "vehicle.output: thrust_body | acceleration | ..."},
-    "setpoint_ned": _opt_vec("the setpoint vector as sent, NED: acceleration (m/s^2) for output "
-                             "'acceleration', force (N) for any force output"),
-    "thrust_body_frd": _opt_vec("normalised thrust_body as sent (FRD, -1..1) for output 'thrust_body'")},
-    required=["t", "u_enu_n", "output"])
-
-ESTIMATES = _obj("slungload.Estimates", "The four disturbance estimates of Section VII and the truth, m/s^2, ENU", {
-    "t": _T, "d_T": _vec("d_hat_T"), "D_T": _vec("D_hat_T"), "d_tau": _vec("d_hat_tau"), "D_tau": _vec("D_hat_tau"),
-    "d_true": _opt_vec("true d of (11), where known"), "D_true": _opt_vec("true D of (11), where known")})
-
-TENSION = _obj("slungload.Tension", "Cable tension, N", {
-    "t": _T, "true_n": _opt_num("the plant's tension, where known"),
-    "slack": {"type": ["boolean", "null"], "description": "the plant's slack flag, where known"},
-    "predicted_n": _opt_num("the controller's prediction by (5)/(83)")})
-
-LYAPUNOV = _obj("slungload.Lyapunov", "The controller's Lyapunov function", {"t": _T, "V6": {"type": "number"}})
-
-LINK = _obj("slungload.Link", "Link health (fly)", {
-    "t": _T, "rx": {"type": "integer", "description": "MAVLink messages received"},
-    "tx": {"type": "integer", "description": "MAVLink messages sent"},
-    "setpoints_sent": {"type": "integer", "description": "setpoints sent since the link opened"},
-    "telemetry_age_s": _opt_num("age of the older of the vehicle and load states, s"),
-    "drops": {"type": "integer", "description": "messages lost (sequence gaps)"},
-    "telemetry_gaps": {"type": "integer", "description": "gaps longer than link.telemetry_timeout_s so far"},
-    "loop_period_s": _opt_num("measured period of this control-loop iteration, s"),
-    "failsafe": {"type": ["string", "null"], "description": "the active failsafe reason"}})
-
-CHANNELS: dict[str, dict[str, Any]] = {
-    "/tf": FRAME_TRANSFORMS, "/scene": SCENE_UPDATE, "/log": LOG, "/state": STATE, "/desired": DESIRED,
-    "/control": CONTROL, "/estimates": ESTIMATES, "/tension": TENSION, "/lyapunov": LYAPUNOV, "/link": LINK,
-}
-
-
-# --------------------------------------------------------------------------------------------- samples
-
-@dataclass(frozen=True)
-class LinkHealth:
-    """The app's link counters at one control period (cumulative since the link opened)."""
-
-    rx: int
-    tx: int
-    setpoints_sent: int
-    telemetry_gaps: int
-    drops: int = 0
-    telemetry_age_s: float | None = None
-    loop_period_s: float | None = None
-    failsafe: str | None = None
-
-
-@dataclass(frozen=True)
-class LogSample:
-    """One control period. Vectors are ENU and SI unless the name says otherwise.
-
-    t: flight time, s; z: (p, P, v, V) (12,); p_star: the jet (k+1, 3) (p_*, p_*', ...); u_enu: the force
-    of (82), N; xi: the estimator state (12,) laid out as (d_T, D_T, d_tau, D_tau); setpoint_ned /
-    thrust_body_frd: what went on the wire; d_true, D_true: (11) where known; tension_true / slack_true:
-    the plant's truth; tension_predicted: the controller's (5)/(83); v6: V_6; link: link health; wall_s:
-    wall-clock seconds since the log opened (None: the logger reads its own clock).
-    """
-
-    t: float
-    z: Array
-    p_star: Array
-    u_enu: Array
-    xi: Array
-    setpoint_ned: Array | None = None
-    thrust_body_frd: Array | None = None
-    d_true: Array | None = None
-    D_true: Array | None = None  # noqa: N815 - the paper's symbol
-    tension_true: float | None = None
-    slack_true: bool | None = None
-    tension_predicted: float | None = None
-    v6: float | None = None
-    link: LinkHealth | None = None
-    wall_s: float | None = None
-
-
-@dataclass
-class Columns:
-    """What the metrics need, one entry per record, exactly as logged (shared with review)."""
-
-    t: list[float] = field(default_factory=list)
-    wall_s: list[float] = field(default_factory=list)
-    p: list[list[float]] = field(default_factory=list)
-    p_star: list[list[float]] = field(default_factory=list)
-    xi_last: list[float] = field(default_factory=lambda: [math.nan] * 12)
-    d_true: list[float] | None = None
-    D_true: list[float] | None = None  # noqa: N815
-    tension: dict[float, tuple[float | None, bool | None]] = field(default_factory=dict)
-    link: dict[float, dict[str, Any]] = field(default_factory=dict)
-
-
-def samples_from_columns(columns: Columns) -> FlightSamples:
-    """The metrics' samples from logged columns: tension NaN and slack flags False where a record has none;
-    link counters carried forward (loop period NaN, failsafe None) where a record has no link health."""
-    if not columns.t:
-        raise LogError("the log holds no /state record")
-    t = np.array(columns.t, dtype=float)
-    tension = slack = None
-    if columns.tension:
-        pairs = [columns.tension.get(tk, (None, None)) for tk in columns.t]
-        if any(v is not None for v, _ in pairs):
-            tension = np.array([math.nan if v is None else v for v, _ in pairs], dtype=float)
-        if any(s is not None for _, s in pairs):
-            slack = np.array([bool(s) for _, s in pairs])
-    link = None
-    if columns.link:
-        sent, gaps, periods, reasons = [], [], [], []
-        last: dict[str, Any] = {"setpoints_sent": 0, "telemetry_gaps": 0}
-        for tk in columns.t:
-            row = columns.link.get(tk)
-            last = row if row is not None else {**last, "loop_period_s": None, "failsafe": None}
-            sent.append(last["setpoints_sent"])
-            gaps.append(last["telemetry_gaps"])
-            periods.append(math.nan if last.get("loop_period_s") is None else last["loop_period_s"])
-            reasons.append(last.get("failsafe"))
-        link = LinkSamples(np.array(sent, dtype=float), np.array(gaps, dtype=float),
-                           np.array(periods, dtype=float), tuple(reasons))
-    return FlightSamples(
-        t_s=t, load_position_m=np.array(columns.p, dtype=float),
-        desired_position_m=np.array(columns.p_star, dtype=float),
-        estimates_final=np.array(columns.xi_last, dtype=float), tension_n=tension, slack=slack,
-        d_true=None if columns.d_true is None else np.array(columns.d_true, dtype=float),
-        D_true=None if columns.D_true is None else np.array(columns.D_true, dtype=float), link=link)
-
-
-# --------------------------------------------------------------------------------------------- writing
 
 class _DirectFile:
     """A write-only file with no user-space buffer: each write the MCAP writer makes (a whole chunk and its
@@ -334,37 +127,6 @@ def encode(message: dict[str, Any]) -> bytes:
 
 def _list(value: Array | None) -> list[float] | None:
     return None if value is None else np.asarray(value, dtype=float).tolist()
-
-
-def _stamp(ns: int) -> dict[str, int]:
-    sec, nsec = divmod(ns, 1_000_000_000)
-    return {"sec": sec, "nsec": nsec}
-
-
-def _xyz(v: list[float]) -> dict[str, float]:
-    return {"x": v[0], "y": v[1], "z": v[2]}
-
-
-_IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
-_FOREVER = {"sec": 0, "nsec": 0}
-
-
-def _sphere(center: list[float], size: float, rgba: tuple[float, float, float, float]) -> dict[str, Any]:
-    return {"pose": {"position": _xyz(center), "orientation": _IDENTITY_POSE["orientation"]},
-            "size": {"x": size, "y": size, "z": size}, "color": dict(zip("rgba", rgba))}
-
-
-def _line(points: list[list[float]], thickness: float, rgba: tuple[float, float, float, float]) -> dict[str, Any]:
-    return {"type": 0, "pose": _IDENTITY_POSE, "thickness": thickness, "scale_invariant": False,
-            "points": [_xyz(q) for q in points], "color": dict(zip("rgba", rgba)), "colors": [], "indices": []}
-
-
-def _entity(stamp: dict[str, int], entity_id: str, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
-    entity: dict[str, Any] = {"timestamp": stamp, "frame_id": "world", "id": entity_id, "lifetime": _FOREVER,
-                              "frame_locked": False, "metadata": []}
-    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
-        entity[kind] = primitives.get(kind, [])
-    return entity
 
 
 def _versions() -> dict[str, str]:
@@ -547,21 +309,12 @@ class FlightLog:
             self._columns.link[t] = row
 
     def _record_scene(self, t: float, ns: int, z: list[float], p_star: list[float]) -> None:
-        stamp = _stamp(ns)
-        frames = (("vehicle", z[3:6]), ("load", z[0:3]), ("desired", p_star))
-        self._put("/tf", ns, {"transforms": [
-            {"timestamp": stamp, "parent_frame_id": "world", "child_frame_id": name, "translation": _xyz(where),
-             "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}} for name, where in frames]})
-        bodies = _entity(stamp, "bodies",
-                         spheres=[_sphere(z[0:3], 0.15, (0.95, 0.55, 0.1, 1.0)),
-                                  _sphere(z[3:6], 0.3, (0.2, 0.45, 0.9, 1.0)),
-                                  _sphere(p_star, 0.08, (0.1, 0.75, 0.3, 0.8))],
-                         lines=[_line([z[3:6], z[0:3]], 0.02, (0.15, 0.15, 0.15, 1.0))])
-        self._put("/scene", ns, {"deletions": [], "entities": [bodies]})
+        stamp = scene.stamp(ns)
+        self._put("/tf", ns, scene.frame_transforms(stamp, z, p_star))
+        self._put("/scene", ns, scene.bodies(stamp, z, p_star))
         if self._path_points is not None and t >= self._next_path - 1e-9:
             self._next_path = max(self._next_path, t) + PATH_PERIOD_S
-            path = _entity(stamp, "desired_path", lines=[_line(self._path_points, 0.015, (0.1, 0.75, 0.3, 0.6))])
-            self._put("/scene", ns, {"deletions": [], "entities": [path]})
+            self._put("/scene", ns, scene.desired_path(stamp, self._path_points))
 
     def _maybe_finish_chunk(self, t: float) -> None:
         if self._chunk_t0 is None:
@@ -582,7 +335,7 @@ class FlightLog:
         if number is None or not 0 <= number <= 5:
             raise LogError(f"unknown log level {level!r}; use one of {', '.join(LEVELS)}")
         ns = self._ns(self._last_t if t is None else float(t))
-        self._put("/log", ns, {"timestamp": _stamp(ns), "level": number, "message": str(text), "name": "slungload",
+        self._put("/log", ns, {"timestamp": scene.stamp(ns), "level": number, "message": str(text), "name": "slungload",
                                "file": "", "line": 0})
 
     def write_metrics(self, metrics: dict[str, Any]) -> None:
@@ -602,74 +355,3 @@ class FlightLog:
             self._writer.finish()
         finally:
             self._file.close()
-
-
-# --------------------------------------------------------------------------------------------- reading
-
-@dataclass(frozen=True)
-class StreamedLog:
-    """Everything a streaming read of a (possibly truncated) log recovered."""
-
-    schemas: dict[int, Schema]
-    channels: dict[int, Channel]
-    messages: list[Message]
-    metadata: list[Metadata]
-    complete: bool
-    error: str | None
-
-
-def read_stream(path: str | Path) -> StreamedLog:
-    """Read a log front to back without seeking, chunk by chunk (checking each chunk's CRC), and stop at the
-    first record that is cut off or damaged: what a crash left behind, every complete chunk of it."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    messages: list[Message] = []
-    metas: list[Metadata] = []
-    complete, error = False, None
-    with open(path, "rb") as stream:
-        try:
-            for record in StreamReader(stream, emit_chunks=True, record_size_limit=1 << 30).records:
-                inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
-                for item in inner:
-                    if isinstance(item, Schema):
-                        schemas[item.id] = item
-                    elif isinstance(item, Channel):
-                        channels[item.id] = item
-                    elif isinstance(item, Message):
-                        messages.append(item)
-                    elif isinstance(item, Metadata):
-                        metas.append(item)
-            complete = True
-        except (McapError, ValueError, EOFError, OSError, KeyError) as exc:
-            error = f"{type(exc).__name__}: {exc}"
-    return StreamedLog(schemas, channels, messages, metas, complete, error)
-
-
-def recover(src: str | Path, dst: str | Path, *, chunk_size: int = DEFAULT_CHUNK_SIZE) -> StreamedLog:
-    """Rewrite a truncated (or intact) log as an indexed MCAP file: every message of every complete chunk of
-    src, with its schemas, channels and metadata, into dst (zstd chunks, summary and index). Returns what
-    was read; ``complete`` is False when src was cut off."""
-    found = read_stream(src)
-    with open(dst, "wb") as out:
-        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, index_types=INDEX_TYPES)
-        writer.start(profile="", library=f"slungload {__version__} recover")
-        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
-                      for sid, s in sorted(found.schemas.items())}
-        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
-                                                    dict(c.metadata))
-                       for cid, c in sorted(found.channels.items())}
-        for meta in found.metadata:
-            writer.add_metadata(meta.name, dict(meta.metadata))
-        for m in found.messages:
-            if m.channel_id in channel_ids:
-                writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
-        writer.finish()
-    return found
-
-
-def iter_topic(messages: list[Message], channels: dict[int, Channel], topic: str) -> Iterator[dict[str, Any]]:
-    """Decoded JSON messages of one topic, in file order."""
-    ids = {cid for cid, c in channels.items() if c.topic == topic}
-    for m in messages:
-        if m.channel_id in ids:
-            yield json.loads(m.data)

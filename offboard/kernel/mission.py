@@ -14,13 +14,19 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, get_type_hints
+from typing import Any, Callable, Protocol, get_type_hints
+
+import numpy as np
+from numpy.typing import NDArray
+
+from offboard.kernel.errors import BadInput
+from offboard.kernel.model import E3, Params
 
 Vec3 = tuple[float, float, float]
 Check = Callable[[Any], str | None]
 
 
-class MissionError(ValueError):
+class MissionError(BadInput):
     """A mission that cannot be flown as written: names the file, the key and why."""
 
     def __init__(self, source: str, key: str, reason: str) -> None:
@@ -113,7 +119,7 @@ class Wind:
 
 
 @dataclass(frozen=True)
-class Trajectory:
+class TrajectoryConfig:
     kind: str = key("lemniscate", one_of("hover", "circle", "lemniscate", "waypoints"), "the desired load path")
     period_s: float = key(12.0, positive, "lemniscate and circle: one lap")
     radius_m: float = key(2.0, non_negative, "r of the lemniscate and circle")
@@ -156,7 +162,7 @@ GAIN_SETS: dict[str, dict[str, float]] = {"paper": PAPER_GAINS, "fast": FAST_GAI
 
 
 @dataclass(frozen=True)
-class Controller:
+class ControllerConfig:
     estimators: bool = key(True, doc="false: the four estimators frozen at zero")
     gain_set: str = key("paper", doc="named set of the values below; explicit keys override it")
     d_bound: float = key(PAPER_GAINS["d_bound"], positive, "d-bar, bound on ||d||, m/s^2")
@@ -183,7 +189,7 @@ class Controller:
 
 
 @dataclass(frozen=True)
-class Link:
+class LinkConfig:
     url: str = key("udpin:0.0.0.0:14540", doc="for --connect")
     system_id: int = key(1, in_range(1, 255), "the app's own system id")
     component_id: int = key(191, in_range(1, 255), "the app's own component id (onboard computer)")
@@ -198,7 +204,7 @@ class Link:
 
 
 @dataclass(frozen=True)
-class Autopilot:
+class AutopilotConfig:
     offboard_loss_timeout_s: float = key(1.0, positive, "PX4 COM_OF_LOSS_T")
     failsafe_action: str = key("hold", one_of("hold", "land"), "what the autopilot does on setpoint loss")
     telemetry_hz: float = key(250.0, positive, "rate of state telemetry (and of lockstep physics)")
@@ -211,7 +217,7 @@ class Autopilot:
 
 
 @dataclass(frozen=True)
-class Plant:
+class PlantConfig:
     cable_model: str = key("hybrid", one_of("hybrid", "rigid"), "hybrid: taut or slack; rigid: (4) only")
     max_force_n: float = key(math.inf, positive, "norm limit of the vehicle's force")
     actuator_time_constant_s: float = key(0.0, non_negative, "first-order lag of the force")
@@ -244,12 +250,12 @@ class Mission:
     load: Load
     name: str = key("mission", doc="used in log names; default: the file's stem")
     wind: Wind = field(default_factory=Wind)
-    trajectory: Trajectory = field(default_factory=Trajectory)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     initial: Initial = field(default_factory=Initial)
-    controller: Controller = field(default_factory=Controller)
-    link: Link = field(default_factory=Link)
-    autopilot: Autopilot = field(default_factory=Autopilot)
-    plant: Plant = field(default_factory=Plant)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
     faults: Faults = field(default_factory=Faults)
     sim: Sim = field(default_factory=Sim)
     source: str = field(default="<mission>", compare=False)
@@ -370,7 +376,7 @@ def from_table(table: dict[str, Any], source: str = "<mission>") -> Mission:
         gains = GAIN_SETS[gain_set]
     sections = {k: v for k, v in table.items() if k != "controller"}
     mission = _build(Mission, sections, source, "")
-    built = _build(Controller, controller, source, "controller.", overlay=dict(gains))
+    built = _build(ControllerConfig, controller, source, "controller.", overlay=dict(gains))
     mission = dataclasses.replace(mission, controller=built, source=source, table=table)
     if mission.name == "mission" and source not in ("<mission>", "<default>"):
         mission = dataclasses.replace(mission, name=Path(source).stem)
@@ -417,3 +423,32 @@ def describe() -> list[tuple[str, str, str]]:
     """(key, default, description) for every mission key, for the README's mission reference."""
     return [(name, "required" if f.default is dataclasses.MISSING else repr(f.default), f.metadata.get("doc", ""))
             for name, _, f in keys()]
+
+
+class _Jet(Protocol):
+    def jet(self, t: Any, order: int) -> NDArray[np.float64]: ...
+
+
+def plant_params(m: Mission) -> Params:
+    """The true physical parameters of the simulated plant: [vehicle] and [load]."""
+    return Params(m.vehicle.mass_kg, m.load.mass_kg, m.load.cable_length_m)
+
+
+def belief_params(m: Mission) -> Params:
+    """What the controller believes (``controller.model``), each value defaulting to the plant's."""
+    belief = m.controller.model
+    return Params(belief.vehicle_mass_kg or m.vehicle.mass_kg, belief.load_mass_kg or m.load.mass_kg,
+                  belief.cable_length_m or m.load.cable_length_m)
+
+
+def initial_state(m: Mission, traj: _Jet) -> NDArray[np.float64]:
+    """z(0) = (p, P, v, V) from [initial], the defaults filled in: the load on p_*(0) moving with p_*'(0), the
+    vehicle above it by the cable length and moving with it."""
+    jet = traj.jet(0.0, 1)
+    i = m.initial
+    p = np.asarray(i.load_position_m if i.load_position_m is not None else jet[0], dtype=float)
+    v = np.asarray(i.load_velocity_m_s if i.load_velocity_m_s is not None else jet[1], dtype=float)
+    P = np.asarray(i.vehicle_position_m, dtype=float) if i.vehicle_position_m is not None \
+        else p + m.load.cable_length_m * E3
+    V = np.asarray(i.vehicle_velocity_m_s, dtype=float) if i.vehicle_velocity_m_s is not None else v
+    return np.concatenate([p, P, v, V])

@@ -13,13 +13,15 @@ from typing import Any
 
 import numpy as np
 
-from offboard import closed_loop, console
-from offboard import mission as mission_mod
+from offboard import console
+from offboard.sim import closed_loop
+from offboard.kernel import mission as mission_mod
 from offboard.control.controller import Controller
-from offboard.log import FlightLog, LogSample
+from offboard.log.schema import LogSample
+from offboard.log.writer import FlightLog
 from offboard.metrics import FlightSamples, compute_metrics
-from offboard.trajectory import from_mission as trajectory_from_mission
-from offboard.trajectory import path_points
+from offboard.kernel.trajectory import from_mission as trajectory_from_mission
+from offboard.kernel.trajectory import path_points
 
 
 @dataclass(frozen=True)
@@ -73,8 +75,11 @@ def run(m: mission_mod.Mission, *, duration_s: float | None = None, rate_hz: flo
     display = console.Progress(duration, quiet)
     failsafe = None
     try:
-        result = closed_loop.simulate(m, duration_s=duration, rate_hz=rate_hz,
-                                      progress=lambda t, e: display.update(t, e))
+        report = display.update
+        if rate_hz is None:
+            result = closed_loop.simulate_continuous(m, duration_s=duration, progress=report)
+        else:
+            result = closed_loop.simulate_sampled(m, rate_hz, duration_s=duration, progress=report)
     except closed_loop.LoopAborted as exc:
         result, failsafe = exc.result, f"t = {exc.t_s:.3f} s: {exc.reason}"
     finally:

@@ -1,0 +1,81 @@
+"""One period of the sampled law, the single implementation that ``fly`` and ``sim --rate`` both run.
+
+A period at flight time t with the paired state z = (p, P, v, V) (see :func:`offboard.kernel.frames.slung_state`):
+1. the domain check: the law (82) is undefined where a value is not finite, where ||P - p|| = 0 (the cable
+   direction n), or where an estimate has left its ball (the projection's domain, Definition 2);
+2. the jet of p_* at t (derivatives 0..4, (6b));
+3. u = u_cl(t, z, xi) of (82), held over the period (zero-order hold);
+4. xi integrated over the period dt (one Euler step and the radial clip, :meth:`Controller.step`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from offboard.control.controller import Controller, Gains
+from offboard.kernel.errors import EXIT_FAILSAFE, SlungloadError
+from offboard.kernel.trajectory import Trajectory
+
+Array = NDArray[np.float64]
+# Relative slack on the estimates' balls before a state is declared out of the domain: the projection keeps the
+# closed balls invariant in continuous time, and the sampled step clips onto them, so only rounding remains.
+BALL_TOLERANCE = 1e-6
+ESTIMATE_NAMES = ("d_T", "D_T", "d_tau", "D_tau")
+
+
+class OutOfDomain(SlungloadError):
+    """The state or an estimate is outside the law's domain at flight time ``t`` (s) for ``reason``: a failsafe."""
+
+    exit_code = EXIT_FAILSAFE
+
+    def __init__(self, reason: str, t: float) -> None:
+        super().__init__(f"t = {t:.3f} s: {reason}")
+        self.reason, self.t = reason, t
+
+
+def domain_reason(gains: Gains, z: Array, xi: Array) -> str | None:
+    """Why (z, xi) lies outside the domain of the law (82), or None."""
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(xi))):
+        return "the state or an estimate is not finite"
+    if np.linalg.norm(z[3:6] - z[0:3]) < 1e-9:
+        return "||P - p|| = 0: the cable direction n is undefined"
+    if not gains.estimators:
+        return None
+    for k, (name, radius) in enumerate(zip(ESTIMATE_NAMES, gains.ball_radii)):
+        size = float(np.linalg.norm(xi[3 * k:3 * k + 3]))
+        if size > radius * (1 + BALL_TOLERANCE):
+            return f"||{name}|| = {size:.6f} left its ball of radius {radius}"
+    return None
+
+
+@dataclass(frozen=True)
+class Period:
+    """What one period computed: flight time t (s), the state z and the estimates xi it started from, the jet of
+    p_* at t (5 x 3), and the force u held over it (N, ENU)."""
+
+    t: float
+    z: Array
+    xi: Array
+    jet: Array
+    u: Array
+
+
+class ControlPeriod:
+    """The sampled law with its estimator state: ``period = control(t, z, dt)``; ``control.xi`` is then the
+    estimate at t + dt. Raises :class:`OutOfDomain` (and leaves xi as it was) outside the law's domain."""
+
+    def __init__(self, controller: Controller, trajectory: Trajectory, xi0: Array | None = None) -> None:
+        self.controller, self.trajectory = controller, trajectory
+        self.xi = np.zeros(12) if xi0 is None or not controller.gains.estimators else np.asarray(xi0, dtype=float)
+
+    def __call__(self, t: float, z: Array, dt: float) -> Period:
+        xi = self.xi
+        reason = domain_reason(self.controller.gains, z, xi)
+        if reason is not None:
+            raise OutOfDomain(reason, t)
+        jet = self.trajectory.jet(t, 4)
+        u, self.xi = self.controller.step(z, xi, jet, dt)
+        return Period(t, z, xi, jet, u)

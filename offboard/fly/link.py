@@ -1,0 +1,311 @@
+"""MAVLink 2 on asyncio: the offboard app's link (UDP or serial) and the raw stream's telemetry log.
+
+Transport: an :class:`asyncio.DatagramProtocol` feeds each datagram to the kernel's parser (a datagram may carry
+several messages; a bad one is counted as a drop and the rest of the datagram is still read).
+``udpin:HOST:PORT`` binds and learns the peer from its packets (replies go to the latest sender; nothing is
+sent before the first); ``udpout:HOST:PORT`` sends first, from a free local port.
+A serial device (``/dev/ttyACM0:921600``) is read and written by two small threads through pymavlink's
+``mavserial`` (pyserial), handing bytes to the same parser on the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import queue
+import struct
+import threading
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.kernel.mavlink.codec import Codec, LinkError, parse_datagram
+from offboard.kernel.mavlink.endpoint import Endpoint
+from offboard.kernel.mavlink.telemetry import CommandAck, Decoder
+
+
+class CommandTimeout(LinkError):
+    """No COMMAND_ACK for a command after every retry."""
+
+
+def heartbeat_onboard() -> mavlink.MAVLink_heartbeat_message:
+    """A companion computer's HEARTBEAT: MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID."""
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                             0, 0, mavlink.MAV_STATE_ACTIVE, 3)
+
+
+class Tlog:
+    """The raw MAVLink stream as a telemetry log (.tlog), for MAVLink tools (pymavlink's mavlogdump, MAVExplorer,
+    QGroundControl): each frame, in or out, preceded by its wall-clock time in microseconds since the Unix
+    epoch as a big-endian uint64. Use ``link.recorder = tlog.write``."""
+
+    _stamp = struct.Struct(">Q")
+
+    def __init__(self, path: str | Path) -> None:
+        self._file = open(path, "wb")
+
+    def write(self, frame: bytes) -> None:
+        self._file.write(self._stamp.pack(time.time_ns() // 1000) + frame)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@dataclass
+class LinkStats:
+    """Counters: messages received and sent, datagrams received, frames dropped as unparsable, messages lost
+    by a lagging ``messages()`` reader, subscriber exceptions (each also goes to the loop's exception handler)."""
+
+    rx: int = 0
+    tx: int = 0
+    datagrams: int = 0
+    drops: int = 0
+    queue_overflows: int = 0
+    callback_errors: int = 0
+
+
+Callback = Callable[[mavlink.MAVLink_message], None]
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, link: "Link") -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self.link.peer is None or self.link.endpoint.kind == "udpin":
+            self.link.peer = addr
+        self.link.feed(data)
+
+    def error_received(self, exc: Exception) -> None:
+        self.link.stats.drops += 1  # e.g. ICMP port unreachable while the peer is not up yet
+
+
+@dataclass
+class _Serial:
+    """pymavlink's mavserial on two threads: reads hand bytes to the loop, writes come from a queue."""
+
+    port: Any
+    outgoing: "queue.Queue[bytes | None]" = field(default_factory=queue.Queue)
+    running: bool = True
+
+    def start(self, loop: asyncio.AbstractEventLoop, feed: Callable[[bytes], None]) -> None:
+        serial = self.port.port  # pyserial's Serial under mavserial
+
+        def read() -> None:  # block for one byte (at most the port's timeout), then take what is waiting
+            try:
+                while self.running:
+                    first = serial.read(1)
+                    if first:
+                        loop.call_soon_threadsafe(feed, bytes(first + serial.read(serial.in_waiting)))
+            except Exception:  # the port was closed under the reader, or the device went away
+                self.running = False
+
+        def write() -> None:
+            while (data := self.outgoing.get()) is not None:
+                self.port.write(data)
+
+        threading.Thread(target=read, name="mavlink-serial-read", daemon=True).start()
+        threading.Thread(target=write, name="mavlink-serial-write", daemon=True).start()
+
+    def close(self) -> None:
+        self.running = False
+        self.outgoing.put(None)
+        self.port.close()
+
+
+class Link:
+    """A MAVLink 2 connection on asyncio, in the spirit of MAVSDK's small API.
+
+    ``link = await Link.open("udpin:0.0.0.0:14540", system_id=1, component_id=191)``;
+    ``link.send(msg)``; ``async for msg in link.messages(): ...`` or ``link.subscribe(callback)``;
+    ``await link.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, 1)``; ``link.close()``.
+    """
+
+    def __init__(self, endpoint: Endpoint, system_id: int, component_id: int) -> None:
+        self.endpoint = endpoint
+        self.codec = Codec(system_id, component_id)
+        self.stats = LinkStats()
+        self.peer: tuple[str, int] | None = None
+        self.local: tuple[str, int] | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._serial: _Serial | None = None
+        self._callbacks: list[Callback] = []
+        self.recorder: Callable[[bytes], None] | None = None  # every frame in and out, e.g. Tlog.write
+        self._closed = False
+
+    @property
+    def system_id(self) -> int:
+        return self.codec.srcSystem
+
+    @property
+    def component_id(self) -> int:
+        return self.codec.srcComponent
+
+    @classmethod
+    async def open(cls, url: str, system_id: int = 1, component_id: int = 191) -> "Link":
+        """Open the endpoint of the URL (udpin binds HOST:PORT; udpout sends to it from a free port)."""
+        endpoint = Endpoint.parse(url)
+        link = cls(endpoint, system_id, component_id)
+        loop = asyncio.get_running_loop()
+        if endpoint.kind == "serial":
+            link._serial = await loop.run_in_executor(None, _open_serial, endpoint)
+            link._serial.start(loop, link.feed)
+            return link
+        try:
+            if endpoint.kind == "udpin":
+                transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(link),
+                                                                   local_addr=(endpoint.host, endpoint.port))
+            else:
+                link.peer = (endpoint.host, endpoint.port)
+                transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(link),
+                                                                   remote_addr=link.peer)
+        except OSError as exc:
+            raise LinkError(f"cannot open {url}: {exc.strerror or exc}") from None
+        link._transport = transport
+        link.local = transport.get_extra_info("sockname")[:2]
+        return link
+
+    # ---- receiving -------------------------------------------------------------------------------------------
+    def feed(self, data: bytes) -> None:
+        """Parse one datagram (or serial chunk); every message is handed to the subscribers."""
+        self.stats.datagrams += 1
+        parsed = parse_datagram(self.codec, data, stream=self.endpoint.kind == "serial")
+        self.stats.drops += parsed.drops
+        for msg in parsed.messages:
+            self.stats.rx += 1
+            if self.recorder is not None:
+                self.recorder(bytes(msg.get_msgbuf()))
+            for callback in list(self._callbacks):
+                try:
+                    callback(msg)
+                except Exception as exc:  # one subscriber's bug must not starve the others of telemetry
+                    self.stats.callback_errors += 1
+                    asyncio.get_running_loop().call_exception_handler(
+                        {"message": f"subscriber {callback!r} failed on {msg.get_type()}", "exception": exc})
+
+    def subscribe(self, callback: Callback) -> Callable[[], None]:
+        """Call callback(msg) for every message received (on the loop); returns the unsubscribe function."""
+        self._callbacks.append(callback)
+        return lambda: self._callbacks.remove(callback) if callback in self._callbacks else None
+
+    async def messages(self, maxsize: int = 4096) -> AsyncIterator[mavlink.MAVLink_message]:
+        """Every message received from now on; the oldest are dropped (and counted) if the reader lags."""
+        inbox: asyncio.Queue[mavlink.MAVLink_message] = asyncio.Queue(maxsize)
+
+        def put(msg: mavlink.MAVLink_message) -> None:
+            if inbox.full():
+                inbox.get_nowait()
+                self.stats.queue_overflows += 1
+            inbox.put_nowait(msg)
+
+        unsubscribe = self.subscribe(put)
+        try:
+            while True:
+                yield await inbox.get()
+        finally:
+            unsubscribe()
+
+    async def wait_for(self, predicate: Callable[[mavlink.MAVLink_message], bool],
+                       timeout_s: float) -> mavlink.MAVLink_message:
+        """The first message from now on for which predicate holds; TimeoutError after timeout_s."""
+        future: asyncio.Future[mavlink.MAVLink_message] = asyncio.get_running_loop().create_future()
+
+        def check(msg: mavlink.MAVLink_message) -> None:
+            if not future.done() and predicate(msg):
+                future.set_result(msg)
+
+        unsubscribe = self.subscribe(check)
+        try:
+            return await asyncio.wait_for(future, timeout_s)
+        finally:
+            unsubscribe()
+
+    # ---- sending ---------------------------------------------------------------------------------------------
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        """Pack and send one message (udpin: to the peer learned from its first packet; before it, dropped)."""
+        if self._closed:
+            raise LinkError("the link is closed")
+        data = self.codec.frame(msg)
+        if self.recorder is not None:
+            self.recorder(data)
+        if self._serial is not None:
+            self._serial.outgoing.put(data)
+        elif self._transport is not None and self.peer is not None:
+            if self.endpoint.kind == "udpout":
+                self._transport.sendto(data)
+            else:
+                self._transport.sendto(data, self.peer)
+        else:
+            return
+        self.stats.tx += 1
+
+    async def command_long(self, target_system: int, target_component: int, command: int, *params: float,
+                           timeout_s: float = 0.5, retries: int = 3) -> CommandAck:
+        """Send COMMAND_LONG and wait for the COMMAND_ACK of that command from that target, retrying.
+
+        MAV_RESULT_IN_PROGRESS extends the wait without a resend. Raises CommandTimeout after all retries.
+        """
+        values = [float(p) for p in params] + [0.0] * (7 - len(params))
+        if len(values) != 7:
+            raise LinkError("COMMAND_LONG takes at most 7 parameters")
+
+        def matches(msg: mavlink.MAVLink_message) -> bool:
+            return (msg.get_type() == "COMMAND_ACK" and msg.command == command
+                    and msg.get_srcSystem() == target_system
+                    and (target_component == 0 or msg.get_srcComponent() == target_component)
+                    and msg.target_system in (0, self.system_id)
+                    and msg.target_component in (0, self.component_id))
+
+        acks: asyncio.Queue[mavlink.MAVLink_message] = asyncio.Queue()
+        unsubscribe = self.subscribe(lambda msg: acks.put_nowait(msg) if matches(msg) else None)
+        loop = asyncio.get_running_loop()
+        try:
+            for attempt in range(retries + 1):
+                self.send(mavlink.MAVLink_command_long_message(target_system, target_component, command,
+                                                               min(attempt, 255), *values))
+                deadline = loop.time() + timeout_s
+                while (remaining := deadline - loop.time()) > 0:
+                    try:
+                        ack = await asyncio.wait_for(acks.get(), remaining)
+                    except TimeoutError:
+                        break
+                    if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                        deadline = loop.time() + timeout_s
+                        continue
+                    event = Decoder().decode(ack)
+                    assert isinstance(event, CommandAck)
+                    return event
+        finally:
+            unsubscribe()
+        raise CommandTimeout(f"no COMMAND_ACK for command {command} from {target_system}/{target_component} "
+                             f"after {retries + 1} attempts")
+
+    def close(self) -> None:
+        """Close the socket (or serial device); further sends raise LinkError."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._transport is not None:
+            self._transport.close()
+        if self._serial is not None:
+            self._serial.close()
+
+    async def __aenter__(self) -> "Link":
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _open_serial(endpoint: Endpoint) -> _Serial:
+    from pymavlink import mavutil
+
+    try:
+        port = mavutil.mavserial(endpoint.host, baud=endpoint.port, autoreconnect=False)
+    except Exception as exc:  # pyserial raises its own SerialException
+        raise LinkError(f"cannot open serial {endpoint.host}: {exc}") from None
+    port.port.timeout = 0.1  # the reader thread blocks at most this long, so close() is prompt
+    return _Serial(port)

@@ -1,0 +1,158 @@
+"""Telemetry decoders: MAVLink messages to events in the paper's frame (ENU, SI), the body chosen by the
+sender's ids, never by content."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.kernel import frames
+from offboard.kernel.frames import Array
+from offboard.kernel.mavlink import px4
+from offboard.kernel.model import GRAVITY_M_S2
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """A body's state from ODOMETRY or LOCAL_POSITION_NED, converted to ENU.
+
+    body is "vehicle" or "load" (chosen by the sender's ids, never by content); time_s is the sender's
+    boot time; q_wxyz the attitude (body FRD -> NED), None when the message carries none.
+    """
+
+    body: str
+    time_s: float
+    time_boot_ms: int
+    state: frames.BodyState
+    q_wxyz: Array | None
+
+
+@dataclass(frozen=True)
+class Attitude:
+    time_s: float
+    time_boot_ms: int
+    q_wxyz: Array
+
+
+@dataclass(frozen=True)
+class Cable:
+    """Cable length |P - p| (m) and tension (N) from WINCH_STATUS (whose tension is in kg of force)."""
+
+    time_s: float
+    length_m: float
+    tension_n: float
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    system: int
+    component: int
+    type: int
+    autopilot: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def px4_mode(self) -> tuple[int, int]:
+        """(main, sub) of PX4's custom mode."""
+        return px4.mode_of(self.custom_mode)
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    system: int
+    component: int
+    command: int
+    result: int
+    result_param2: int
+    target_system: int
+    target_component: int
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == mavlink.MAV_RESULT_ACCEPTED
+
+
+@dataclass(frozen=True)
+class StatusText:
+    system: int
+    component: int
+    severity: int
+    text: str
+
+
+@dataclass(frozen=True)
+class Timesync:
+    system: int
+    component: int
+    tc1: int
+    ts1: int
+
+
+Event = Odometry | Attitude | Cable | Heartbeat | CommandAck | StatusText | Timesync
+
+
+def _velocity_ned(msg: mavlink.MAVLink_odometry_message, q: Array) -> Array:
+    v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+    if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:
+        return frames.frd_to_ned(v, q)
+    return v
+
+
+@dataclass(frozen=True)
+class Decoder:
+    """Turns messages into events; the vehicle is (target_system, target_component), the load its own ids."""
+
+    target_system: int = 1
+    target_component: int = 1
+    load_system: int = 1
+    load_component: int = 25
+
+    def body_of(self, msg: mavlink.MAVLink_message) -> str | None:
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if source == (self.target_system, self.target_component):
+            return "vehicle"
+        if source == (self.load_system, self.load_component):
+            return "load"
+        return None
+
+    def decode(self, msg: mavlink.MAVLink_message) -> Event | None:
+        """The event of one message, or None for messages (or senders) the app does not use."""
+        kind = msg.get_type()
+        system, component = msg.get_srcSystem(), msg.get_srcComponent()
+        if kind == "HEARTBEAT":
+            return Heartbeat(system, component, msg.type, msg.autopilot, msg.base_mode, msg.custom_mode,
+                             msg.system_status)
+        if kind == "COMMAND_ACK":
+            return CommandAck(system, component, msg.command, msg.result, msg.result_param2,
+                              msg.target_system, msg.target_component)
+        if kind == "STATUSTEXT":
+            text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
+            return StatusText(system, component, msg.severity, text.rstrip("\x00"))
+        if kind == "TIMESYNC":
+            return Timesync(system, component, msg.tc1, msg.ts1)
+        body = self.body_of(msg)
+        if body is None:
+            return None
+        if kind == "ODOMETRY":
+            q = np.array(msg.q, dtype=float)
+            q = q if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0 else np.array([1.0, 0.0, 0.0, 0.0])
+            state = frames.BodyState.from_ned(np.array([msg.x, msg.y, msg.z], dtype=float), _velocity_ned(msg, q))
+            return Odometry(body, msg.time_usec * 1e-6, msg.time_usec // 1000, state, q)
+        if kind == "LOCAL_POSITION_NED" and body == "vehicle":
+            state = frames.BodyState.from_ned(np.array([msg.x, msg.y, msg.z], dtype=float),
+                                              np.array([msg.vx, msg.vy, msg.vz], dtype=float))
+            return Odometry(body, msg.time_boot_ms * 1e-3, msg.time_boot_ms, state, None)
+        if kind == "ATTITUDE_QUATERNION" and body == "vehicle":
+            return Attitude(msg.time_boot_ms * 1e-3, msg.time_boot_ms,
+                            np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float))
+        if kind == "WINCH_STATUS":
+            return Cable(msg.time_usec * 1e-6, float(msg.line_length), float(msg.tension) * GRAVITY_M_S2)
+        return None

@@ -1,0 +1,177 @@
+"""Reading flight logs back: a streaming read of every complete chunk (what a crash leaves), the recovery of an
+indexed copy, and the decoding of a topic's JSON messages."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
+
+from offboard import __version__
+from offboard.log.schema import FAILSAFE_PREFIX, Columns, LogError
+from offboard.log.writer import DEFAULT_CHUNK_SIZE, INDEX_TYPES
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StreamedLog:
+    """Everything a streaming read of a (possibly truncated) log recovered."""
+
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    messages: list[Message]
+    metadata: list[Metadata]
+    complete: bool
+    error: str | None
+
+
+def read_stream(path: str | Path) -> StreamedLog:
+    """Read a log front to back without seeking, chunk by chunk (checking each chunk's CRC), and stop at the
+    first record that is cut off or damaged: what a crash left behind, every complete chunk of it."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    metas: list[Metadata] = []
+    complete, error = False, None
+    with open(path, "rb") as stream:
+        try:
+            for record in StreamReader(stream, emit_chunks=True, record_size_limit=1 << 30).records:
+                inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
+                for item in inner:
+                    if isinstance(item, Schema):
+                        schemas[item.id] = item
+                    elif isinstance(item, Channel):
+                        channels[item.id] = item
+                    elif isinstance(item, Message):
+                        messages.append(item)
+                    elif isinstance(item, Metadata):
+                        metas.append(item)
+            complete = True
+        except (McapError, ValueError, EOFError, OSError, KeyError) as exc:
+            error = f"{type(exc).__name__}: {exc}"
+    return StreamedLog(schemas, channels, messages, metas, complete, error)
+
+
+def recover(src: str | Path, dst: str | Path, *, chunk_size: int = DEFAULT_CHUNK_SIZE) -> StreamedLog:
+    """Rewrite a truncated (or intact) log as an indexed MCAP file: every message of every complete chunk of
+    src, with its schemas, channels and metadata, into dst (zstd chunks, summary and index). Returns what
+    was read; ``complete`` is False when src was cut off."""
+    found = read_stream(src)
+    with open(dst, "wb") as out:
+        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, index_types=INDEX_TYPES)
+        writer.start(profile="", library=f"slungload {__version__} recover")
+        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
+                      for sid, s in sorted(found.schemas.items())}
+        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
+                                                    dict(c.metadata))
+                       for cid, c in sorted(found.channels.items())}
+        for meta in found.metadata:
+            writer.add_metadata(meta.name, dict(meta.metadata))
+        for m in found.messages:
+            if m.channel_id in channel_ids:
+                writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        writer.finish()
+    return found
+
+
+def iter_topic(messages: list[Message], channels: dict[int, Channel], topic: str) -> Iterator[dict[str, Any]]:
+    """Decoded JSON messages of one topic, in file order."""
+    ids = {cid for cid, c in channels.items() if c.topic == topic}
+    for m in messages:
+        if m.channel_id in ids:
+            yield json.loads(m.data)
+
+
+@dataclass(frozen=True)
+class FlightData:
+    """A log's channels as arrays over the /state records (N of them), for metrics and figures.
+
+    t (N,) s; z (N, 12) (p, P, v, V) ENU; jet (N, k+1, 3) the desired jet; u (N, 3) N, ENU; xi (N, 12) with
+    the layout (d_T, D_T, d_tau, D_tau); d_true, D_true (N, 3) NaN where unknown; tension_true,
+    tension_predicted (N,) N, NaN where unknown; slack (N,) bool; mission: the
+    mission table of the metadata, or None; name: the mission's name or the file's stem.
+    """
+
+    path: Path
+    columns: Columns
+    t: Array
+    z: Array
+    jet: Array
+    u: Array
+    xi: Array
+    d_true: Array
+    D_true: Array  # noqa: N815
+    tension_true: Array
+    tension_predicted: Array
+    slack: NDArray[np.bool_]
+    mission: dict[str, Any] | None
+    name: str
+    complete: bool
+    failsafe: str | None = None
+
+
+def _by_time(rows: list[dict[str, Any]]) -> dict[float, dict[str, Any]]:
+    return {row["t"]: row for row in rows}
+
+
+def _vec_or_nan(value: list[float] | None) -> list[float]:
+    return [math.nan] * 3 if value is None else [math.nan if x is None else x for x in value]
+
+
+def load(log_path: str | Path) -> FlightData:
+    """Read a flight log (complete or truncated: a streaming read of every complete chunk)."""
+    path = Path(log_path)
+    found = read_stream(path)
+    topic = {name: list(iter_topic(found.messages, found.channels, name))
+             for name in ("/state", "/desired", "/control", "/estimates", "/tension", "/link", "/log")}
+    states = sorted(topic["/state"], key=lambda row: row["t"])
+    if not states:
+        raise LogError(f"{path}: no /state message (not a slungload flight log, or nothing survived)")
+    desired, control, estimates = (_by_time(topic[n]) for n in ("/desired", "/control", "/estimates"))
+    tension, link = _by_time(topic["/tension"]), _by_time(topic["/link"])
+    whole = [row["t"] in desired and row["t"] in estimates for row in states]
+    kept = whole.index(False) if False in whole else len(whole)
+    if any(whole[kept:]):
+        raise LogError(f"{path}: /desired or /estimates lack records for some /state times")
+    states = states[:kept]  # a truncated log may end in half a record (if another tool rechunked it)
+    if not states:
+        raise LogError(f"{path}: no complete record")
+    t = [row["t"] for row in states]
+    last = estimates[t[-1]]
+    xi_last = [x for key in ("d_T", "D_T", "d_tau", "D_tau") for x in last[key]]
+    columns = Columns(
+        t=t, wall_s=[row["wall_s"] for row in states], p=[row["p"] for row in states],
+        p_star=[desired[tk]["p_star"] for tk in t], xi_last=[math.nan if x is None else x for x in xi_last],
+        d_true=last["d_true"], D_true=last["D_true"],
+        tension={tk: (row["true_n"], row["slack"]) for tk, row in tension.items()},
+        link={tk: row for tk, row in link.items()})
+    empty = {"true_n": None, "predicted_n": None, "slack": None}
+    mission = next((json.loads(m.metadata["json"]) for m in found.metadata if m.name == "mission"), None)
+    name = str(mission.get("name", path.stem)) if isinstance(mission, dict) else path.stem
+    num = lambda v: math.nan if v is None else v  # noqa: E731
+    return FlightData(
+        path=path, columns=columns, t=np.array(t, dtype=float),
+        z=np.array([[num(x) for x in row["p"] + row["P"] + row["v"] + row["V"]] for row in states], dtype=float),
+        jet=np.array([[[num(x) for x in r] for r in desired[tk]["jet"]] for tk in t], dtype=float),
+        u=np.array([_vec_or_nan(control.get(tk, {}).get("u_enu_n")) for tk in t], dtype=float),
+        xi=np.array([[num(x) for k in ("d_T", "D_T", "d_tau", "D_tau") for x in estimates[tk][k]] for tk in t],
+                    dtype=float),
+        d_true=np.array([_vec_or_nan(estimates[tk]["d_true"]) for tk in t], dtype=float),
+        D_true=np.array([_vec_or_nan(estimates[tk]["D_true"]) for tk in t], dtype=float),
+        tension_true=np.array([num(tension.get(tk, empty)["true_n"]) for tk in t], dtype=float),
+        tension_predicted=np.array([num(tension.get(tk, empty)["predicted_n"]) for tk in t], dtype=float),
+        slack=np.array([bool(tension.get(tk, empty)["slack"]) for tk in t]),
+        mission=mission if isinstance(mission, dict) else None, name=name, complete=found.complete,
+        failsafe=next((row["message"].removeprefix(FAILSAFE_PREFIX) for row in topic["/log"]
+                       if str(row.get("message", "")).startswith(FAILSAFE_PREFIX)), None))
