@@ -1,4 +1,4 @@
-"""The contract's flight metrics, computed from sampled arrays (CONTRACT.md, section Metrics).
+"""The contract's flight metrics, computed from sampled arrays (docs/interface.md, section Metrics).
 
 `sim`, `fly` and `review` all call :func:`compute_metrics`; `review` rebuilds the same
 :class:`FlightSamples` from a flight log (offboard.log writes every field below), so the numbers it

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import matplotlib
 
@@ -40,11 +40,15 @@ from offboard.log.reader import FlightData, load  # noqa: E402
 from offboard.log.schema import samples_from_columns  # noqa: E402
 from offboard.metrics import compute_metrics  # noqa: E402
 
+if TYPE_CHECKING:
+    from matplotlib.typing import RcKeyType
+    from mpl_toolkits.mplot3d import Axes3D
+
 Array = NDArray[np.float64]
 AXES = ("x (East)", "y (North)", "z (Up)")
 AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
-STYLE = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
-         "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 110, "savefig.dpi": 130}
+STYLE: dict[RcKeyType, Any] = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
+                               "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 110, "savefig.dpi": 130}
 
 
 def metrics_of(data: FlightData) -> dict[str, Any]:
@@ -95,7 +99,7 @@ def equilibrium_of(data: FlightData) -> tuple[Array, Array] | str:
 
 # --------------------------------------------------------------------------------------------- figures
 
-def _draw_path(ax: Axes, data: FlightData) -> None:
+def _draw_path(ax: Axes3D, data: FlightData) -> None:
     p, P, p_star = data.z[:, 0:3], data.z[:, 3:6], data.jet[:, 0, :]
     ax.plot(*p_star.T, color="tab:green", lw=2.0, alpha=0.8, label="desired $p_*$")
     ax.plot(*p.T, color="tab:orange", lw=1.1, label="load $p$")
@@ -107,10 +111,10 @@ def _draw_path(ax: Axes, data: FlightData) -> None:
     points = np.concatenate([p, P, p_star])
     points = points[np.all(np.isfinite(points), axis=1)]
     if points.size:
-        ax.set_box_aspect(np.maximum(np.ptp(points, axis=0), 0.1 * np.ptp(points, axis=0).max() + 1e-9))  # type: ignore[arg-type]
+        ax.set_box_aspect(np.maximum(np.ptp(points, axis=0), 0.1 * np.ptp(points, axis=0).max() + 1e-9))
     ax.set_xlabel("x East (m)")
     ax.set_ylabel("y North (m)")
-    ax.set_zlabel("z Up (m)")  # type: ignore[attr-defined]
+    ax.set_zlabel("z Up (m)")
     ax.legend(loc="upper left")
     ax.set_title("Paths (grey: the cable)")
 

@@ -71,11 +71,13 @@ FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255            # "1.15.0
 MODE_OFFBOARD, MODE_HOLD, MODE_LAND = px4.MODE_OFFBOARD, px4.MODE_HOLD, px4.MODE_LAND
 
 # Messages streamed by default: id -> default rate ("tel" = autopilot.telemetry_hz), per component kind.
-VEHICLE_STREAMS = {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "tel",
-                   MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-                   MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, MAV.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
-                   MAV.MAVLINK_MSG_ID_HOME_POSITION: 0.0, MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0}
-LOAD_STREAMS = {MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_WINCH_STATUS: "tel"}
+StreamRates = dict[int, float | str]
+VEHICLE_STREAMS: StreamRates = {
+    MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "tel",
+    MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, MAV.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    MAV.MAVLINK_MSG_ID_HOME_POSITION: 0.0, MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0}
+LOAD_STREAMS: StreamRates = {MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_WINCH_STATUS: "tel"}
 STATE_MESSAGES = {"vehicle": frozenset((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
                                         MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)),
                   "load": frozenset((MAV.MAVLINK_MSG_ID_ODOMETRY,))}
@@ -100,8 +102,8 @@ def _matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    return q / np.linalg.norm(q) * (1.0 if q[0] >= 0 else -1.0)
+    quat = np.array(q)
+    return quat / np.linalg.norm(quat) * (1.0 if quat[0] >= 0 else -1.0)
 
 
 def tilt_attitude(force_ned_n: np.ndarray, yaw_ned_rad: float) -> np.ndarray:
@@ -215,11 +217,11 @@ class Autopilot:
         """Lockstep gate: in offboard flight, and no setpoint yet answers the latest whole state sample."""
         return self.offboard_flight and self.setpoint_stamp_ms < self.telemetry_stamp_ms
 
-    def _default_periods(self, streams: dict[int, object]) -> dict[int, int]:
+    def _default_periods(self, streams: StreamRates) -> dict[int, int]:
         steps_per_s = 1e6 / self.step_us
         periods = {}
         for msg_id, rate in streams.items():
-            hz = self.mission.autopilot.telemetry_hz if rate == "tel" else float(rate)  # type: ignore[arg-type]
+            hz = self.mission.autopilot.telemetry_hz if rate == "tel" else float(rate)
             periods[msg_id] = 0 if hz <= 0 else max(1, round(steps_per_s / hz))
         return periods
 
@@ -550,7 +552,7 @@ class Autopilot:
         return MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GENERIC, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
                                              MAV.MAV_STATE_ACTIVE, 3)
 
-    _noisy: tuple[np.ndarray, ...] | None = None
+    _noisy: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def measured(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(P, V, p, v) in NED with the plant's sensor noise, drawn once per step (shared by its messages)."""
@@ -562,7 +564,7 @@ class Autopilot:
                                    [cfg.velocity_noise_m_s]], 3, axis=1)
                 z_ned = z_ned + self.rng.normal(0.0, 1.0, (4, 3)) * sigma
             self._noisy = (z_ned[1], z_ned[3], z_ned[0], z_ned[2])
-        return self._noisy  # type: ignore[return-value]
+        return self._noisy
 
     def _heartbeat(self) -> MAV.MAVLink_message:
         base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence, SupportsFloat, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -155,7 +155,8 @@ def _project(y: Sequence[float], M: float, m: float, l: float) -> tuple[list[flo
 
 
 def _vec3(value: ArrayLike, name: str) -> list[float]:
-    out = value.tolist() if isinstance(value, np.ndarray) else [float(x) for x in value]  # type: ignore[union-attr]
+    # Anything but an array is taken as a sequence of numbers (a scalar fails to iterate, as before).
+    out = value.tolist() if isinstance(value, np.ndarray) else [float(x) for x in cast(Iterable[SupportsFloat], value)]
     if len(out) != 3 or not all(math.isfinite(x) for x in out):
         raise PlantError(f"{name} must be 3 finite numbers, got {value!r}")
     return out
@@ -474,7 +475,8 @@ class Plant:
             c = [dot(r0, r0) - self._l**2, 2 * dot(r0, s0), dot(s0, s0) + dot(r0, a), dot(s0, a), 0.25 * dot(a, a)]
             quartic = np.polynomial.Polynomial(c)
             slope = quartic.deriv()
-            for root in sorted(r.real for r in quartic.roots() if abs(r.imag) <= 1e-9 * (1 + abs(r))):
+            roots = np.asarray(quartic.roots(), dtype=np.complex128)  # real coefficients: float64 or complex128
+            for root in sorted(r.real for r in roots if abs(r.imag) <= 1e-9 * (1 + abs(r))):
                 for _ in range(3):
                     if slope(root) != 0.0:
                         root -= quartic(root) / slope(root)

@@ -169,7 +169,7 @@ class Bridge:
             raise BridgeError(f"cannot open the bridge's socket: {exc.strerror or exc}") from None
         self._transport = transport
         self.local = transport.get_extra_info("sockname")[:2]
-        return self.local  # type: ignore[return-value]
+        return self.local
 
     def _sendto(self, data: bytes) -> None:
         if self._transport is None or self._transport.is_closing() or self.peer is None:
@@ -217,11 +217,16 @@ class Bridge:
 
     async def _wait_answer(self) -> bool:
         loop = asyncio.get_running_loop()
-        self._answer = loop.create_future()
-        timer = loop.call_later(self.mission.autopilot.lockstep_timeout_s,
-                                lambda: self._answer.done() or self._answer.set_result(False))  # type: ignore
+        answer: asyncio.Future[bool] = loop.create_future()
+        self._answer = answer
+
+        def time_out() -> None:
+            if not answer.done():
+                answer.set_result(False)
+
+        timer = loop.call_later(self.mission.autopilot.lockstep_timeout_s, time_out)
         try:
-            return await self._answer
+            return await answer
         finally:
             timer.cancel()
             self._answer = None

@@ -176,7 +176,7 @@ class _ExactSampler:
     stationary_factor: Array
     C: Array
     num: Array
-    den: Array
+    den: NDArray[np.floating]  # np.poly's coefficients (real for the real Ad)
 
     @classmethod
     def build(cls, A: Array, B: Array, C: Array, dt: float) -> "_ExactSampler":

@@ -69,6 +69,22 @@ def test_baseline_over_the_link_agrees_with_the_sampled_sim(tmp_path):
         assert again[key] == value or np.allclose(again[key], value, rtol=1e-9), key
 
 
+@pytest.mark.slow
+def test_two_lockstep_flights_of_a_mission_are_identical(tmp_path):
+    """The sample of t = 0 is always the law's (the OFFBOARD acknowledgement is taken in order with the
+    telemetry), so lockstep flights repeat to the last bit, whatever the scheduling of the two processes."""
+    runs = []
+    for k in range(2):
+        out = run_cli("fly", str(BASELINE), "--duration", "8", "--quiet", "--metrics", f"m{k}.json", "--log",
+                      f"f{k}.mcap", cwd=tmp_path, timeout=300)
+        assert out.returncode == 0, out.stderr
+        runs.append(json.loads((tmp_path / f"m{k}.json").read_text()))
+    # the wall clock's figures, and the setpoints streamed before t = 0 (as long as arming takes in wall time)
+    varying = {"wall_s", "realtime_factor", "loop_period_p99_ms", "setpoints_sent"}
+    assert {k: v for k, v in runs[0].items() if k not in varying} == {k: v for k, v in runs[1].items()
+                                                                       if k not in varying}
+
+
 def test_fly_with_no_mission_flies_the_embedded_default(tmp_path):
     out = run_cli("fly", "--duration", "2", "--metrics", "m.json", cwd=tmp_path)
     assert out.returncode == 0, out.stderr

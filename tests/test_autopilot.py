@@ -504,7 +504,9 @@ def test_hover_setpoint_holds_the_equilibrium_end_to_end(output: str) -> None:
 
 def test_lockstep_waits_only_for_whole_samples_at_the_rates_the_peer_asked_for() -> None:
     """Position and load at 50 Hz, the vehicle's ODOMETRY still at 250 Hz: the bridge waits for an answer at
-    each whole sample (every 5th step) and runs the steps between without waiting: no lockstep timeout."""
+    each whole sample (every 5th step) and runs the steps between without waiting: no lockstep timeout. The
+    timeout is 3 s of wall time, so that a peer starved of CPU for a moment is not one (a bridge that waited at
+    the steps between would time out at each of them, 600 times in 3 s of flight, and never get there)."""
     mission = load(None)
 
     async def main(port: int) -> None:
@@ -529,7 +531,6 @@ def test_lockstep_waits_only_for_whole_samples_at_the_rates_the_peer_asked_for()
         await asyncio.get_running_loop().run_in_executor(None, process.wait)
         peer.lk.close()
 
-    with bridge_process(lockstep=True) as ready:
+    with bridge_process("autopilot.lockstep_timeout_s=3.0", lockstep=True) as ready:
         asyncio.run(main(ready["port"]))
-    print(ready["process"].stderr.read() if not ready["process"].stderr.closed else "closed")
     assert ready["done"]["lockstep_timeouts"] == 0 and ready["done"]["flight_time_s"] >= 3.0

@@ -84,7 +84,7 @@ def test_w_k_is_dv_k_dt_and_non_positive(k: int, gain_set: str) -> None:
 def test_printed_sign_of_73c_breaks_the_lyapunov_decrease() -> None:
     """With (73c) as printed and gamma_theta = 50 > k_theta k_omega gamma_omega, dV_6/dt > 0 where n is near
     n_cl and omega - omega_2 = -c gamma_theta S(n) n_cl / (k_omega gamma_omega): the printed sign adds
-    2 <S(n) grad_n V_4, omega - omega_2> instead of cancelling it (ERRATA 1). The corrected law keeps
+    2 <S(n) grad_n V_4, omega - omega_2> instead of cancelling it (errata 1). The corrected law keeps
     dV_6/dt <= 0 at the same states."""
     g = gains("gamma_theta_50")
     prm = g.vector()

@@ -158,7 +158,7 @@ def test_gain_set_values_and_explicit_keys():
 
 
 def test_default_mission_is_packaged_and_loads_anywhere(tmp_path):
-    code = "from offboard import mission; print(mission.load(None).name)"
+    code = "from offboard.kernel import mission; print(mission.load(None).name)"
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "default"
 
@@ -184,9 +184,12 @@ def test_every_mission_key_is_in_the_readme_reference():
     ("initial.vehicle_position_m=[7, 7, 8.0]", "initial.vehicle_position_m"),
     ("controller.d_hat_bound=8.5", "controller.d_hat_bound"),
 ])
-def test_every_command_refuses_an_impossible_mission(command, override, key, tmp_path):
-    out = subprocess.run([sys.executable, "-m", "offboard.cli", command, str(BASELINE.resolve()), "--set", override],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    lines = out.stderr.strip().splitlines()
-    assert out.returncode == 2 and len(lines) == 1 and key in lines[0] and "Traceback" not in out.stderr
+def test_every_command_refuses_an_impossible_mission(command, override, key, tmp_path, monkeypatch, capsys):
+    """In-process (cli.main): the refusal happens before anything starts; the process-level behaviour (no
+    traceback, exit 2) is covered by test_command_line_errors_have_no_traceback."""
+    mission_path = str(BASELINE.resolve())
+    monkeypatch.chdir(tmp_path)
+    code = cli.main([command, mission_path, "--set", override])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and key in lines[0]
     assert not (tmp_path / "flights").exists()  # nothing flew, nothing was logged

@@ -1,4 +1,4 @@
-"""The smooth projection of Remark 6.1 (ERRATA 2) and log_Vbar: (28b) on the closed ball of radius q_tilde,
+"""The smooth projection of Remark 6.1 (errata 2) and log_Vbar: (28b) on the closed ball of radius q_tilde,
 (28c), identity inside the ball of radius q_bar, smoothness across the switching sphere, log' = d log."""
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def test_points_inwards_on_the_outer_sphere(delta: float) -> None:
 
 def test_closed_ball_invariant_under_an_adversarial_update() -> None:
     """Integrated with a real ODE solver, an update pushing outwards never takes q_hat out of the closed
-    ball of radius q_tilde (ERRATA on (28b): the ball is closed, radius q_tilde)."""
+    ball of radius q_tilde (errata 2, on (28b): the ball is closed, radius q_tilde)."""
     rng = np.random.default_rng(2)
     for _ in range(8):
         direction, q0 = unit(rng), Q_TILDE * rng.uniform() * unit(rng)
@@ -114,7 +114,7 @@ def test_smooth_step() -> None:
 @pytest.mark.parametrize("v_bar", [0.5, 1.5, 200.0, np.inf])
 def test_log_and_its_derivative(v_bar: float) -> None:
     """log_Vbar(v) = Vbar log(1 + v / Vbar) (identity for Vbar = inf), and log' = 1 / (1 + v / Vbar) is its
-    derivative (ERRATA 3)."""
+    derivative (errata 3)."""
     v, r = ca.SX.sym("v"), 0.0 if np.isinf(v_bar) else 1.0 / v_bar
     f = ca.Function("f", [v], [log_vbar(v, r), dlog_vbar(v, r), ca.gradient(log_vbar(v, r), v)])
     for value in (0.0, 0.3, 2.0, 50.0):

@@ -17,10 +17,6 @@ DEFAULTS = pc.Px4McParams()
 SQRT_HALF = math.sqrt(0.5)
 
 
-@pytest.fixture
-def rng() -> np.random.Generator:
-    return np.random.default_rng(20261216)
-
 
 def random_quaternion(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)

@@ -18,10 +18,6 @@ PURE_TORQUE_PATTERNS = {0: np.array([-1.0, 1.0, 1.0, -1.0]),
                         2: np.array([1.0, 1.0, -1.0, -1.0])}
 
 
-@pytest.fixture
-def rng() -> np.random.Generator:
-    return np.random.default_rng(20261215)
-
 
 def random_quaternion(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)

@@ -4,7 +4,7 @@ time-varying gravity g(t) of (14).
 
 The unit vector is built as n = (P - p)/||P - p|| and omega = S(n)(V - v)/||P - p||; on the state space (3a),
 ||P - p|| = l and both equal (9), and off it (a controller whose l differs from the plant's) n stays a unit
-vector (ERRATA, "the controller's unit vector").
+vector (errata 14).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def phi(z: Array, p0: Array, p1: Array) -> Array:
 
 
 def phi_inv(params: Params, x: Array, p0: Array, p1: Array) -> Array:
-    """phi_t^-1(x) of (9) (as ERRATA 10 corrects it): the physical state z = (p, P, v, V)."""
+    """phi_t^-1(x) of (9) (as errata 10 corrects it): the physical state z = (p, P, v, V)."""
     e, nu, n, omega = x[0:3], x[3:6], x[6:9], x[9:12]
     p, v = e + p0, nu + p1
     return np.concatenate([p, p + params.l * n, v, v + params.l * np.cross(omega, n)])

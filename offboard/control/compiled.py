@@ -87,9 +87,9 @@ class BufferedFunction:
         self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
         self._buffer, self._trigger = function.buffer()
         for i, arg in enumerate(self.inputs):
-            self._buffer.set_arg(i, memoryview(arg))
+            self._buffer.set_arg(i, arg.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
         for i, res in enumerate(self.outputs):
-            self._buffer.set_res(i, memoryview(res))
+            self._buffer.set_res(i, res.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
 
     def __call__(self, *args: NDArray[np.float64]) -> list[NDArray[np.float64]]:
         for target, value in zip(self.inputs, args):

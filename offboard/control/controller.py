@@ -103,9 +103,9 @@ class Controller:
         self._u, self._xi_dot = np.zeros(3), np.zeros(12)
         self._buffer, self._trigger = self.function.buffer()
         for i, arg in enumerate((self._z, self._xi, self._jet, self._prm)):
-            self._buffer.set_arg(i, memoryview(arg))
-        self._buffer.set_res(0, memoryview(self._u))
-        self._buffer.set_res(1, memoryview(self._xi_dot))
+            self._buffer.set_arg(i, arg.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
+        self._buffer.set_res(0, self._u.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
+        self._buffer.set_res(1, self._xi_dot.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
 
     @classmethod
     def from_mission(cls, mission: mission_mod.Mission, compiled_law: bool = True) -> Controller:

@@ -6,14 +6,14 @@ omega, g2, d_tau, D_tau); each step's law is an expression in them, and every de
 d omega_2 / dt) is taken by CasADi's AD on that graph. The gains, bounds and the controller's belief of
 (M, m, l) enter as one parameter vector (PARAM_NAMES), so one compiled library serves every mission.
 
-Choices where the paper is ambiguous or misprinted (see docs/estimators.md and ERRATA.md):
-- (73c) carries +gamma_omega^-1 S(n)^T log'(V_2) grad_n V_2 (ERRATA 1); ``printed_73c=True`` builds the
+Choices where the paper is ambiguous or misprinted (see docs/estimators.md and docs/errata.md):
+- (73c) carries +gamma_omega^-1 S(n)^T log'(V_2) grad_n V_2 (errata 1); ``printed_73c=True`` builds the
   printed sign, for the negative test only.
-- omega_2 uses d_hat_T_dot = Q_{delta,T} (ERRATA 5); the step-6 gains are k_dtau, k_Dtau (ERRATA 6).
-- All four estimates are projected, D_hat_T included, as (67) does (ERRATA 8).
+- omega_2 uses d_hat_T_dot = Q_{delta,T} (errata 5); the step-6 gains are k_dtau, k_Dtau (errata 6).
+- All four estimates are projected, D_hat_T included, as (67) does (errata 8).
 - E_delta = -Pi(n) J and E_Delta = Pi(n) (Phi(n) - J n n^T), J = d omega_2 / d nu (the gap of (79)).
-- Physical to canonical: n = (P - p) / ||P - p||, omega = S(n) (V - v) / ||P - p|| (ERRATA, and (9) with
-  ERRATA 10); the input map (10) uses the controller's (M, m, l).
+- Physical to canonical: n = (P - p) / ||P - p||, omega = S(n) (V - v) / ||P - p|| (errata 14, and (9) with
+  errata 10); the input map (10) uses the controller's (M, m, l).
 """
 
 from __future__ import annotations
@@ -167,7 +167,7 @@ def build(printed_73c: bool = False) -> Steps:
     W[3] = dlog2 * h["W_2"] - ca.dot(d - d_T, q_dT - q_dT_raw) / p.k_dT
     field[3] = ca.vertcat(*_canonical(x, T_2, d, D), g1, ca.cross(omega_2, n), g2, q_dT)
 
-    # Step 4 (62), (67): D replaced by D_T, updated by Q_{Delta,T} with Vbar = inf, projected (ERRATA 8).
+    # Step 4 (62), (67): D replaced by D_T, updated by Q_{Delta,T} with Vbar = inf, projected (errata 8).
     q_DT_raw = p.k_DT * ca.dot(n, dlog2 * h["grad_nu_V2"]) * n
     q_DT = project(q_DT_raw, D_T, p.D_bound, p.D_hat_bound, p.proj_delta)
     T_3 = ca.dot(n, h["T3d"] - D_T)                                                          # (62)

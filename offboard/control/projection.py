@@ -1,4 +1,4 @@
-"""The smooth projection operator of Remark 6.1 (with ERRATA 2) and the function log_Vbar of the notation.
+"""The smooth projection operator of Remark 6.1 (with errata 2) and the function log_Vbar of the notation.
 
 Everything here builds CasADi expressions (SX or MX), so that the law's exact derivatives, including the
 projection's inside d omega_cl/dt (Remark 7.8), come from automatic differentiation.
@@ -10,7 +10,7 @@ The operator kept here is
 
 with f(x) = exp((x - 1) / x) for x > 0 and 0 otherwise: it leaves y alone inside the ball of radius q_bar
 and, since f(1) = 1, points strictly inwards on the sphere of radius q_tilde, so that the closed ball of
-radius q_tilde is invariant (ERRATA 2: the printed argument of f and the last factor are misprints).
+radius q_tilde is invariant (errata 2: the printed argument of f and the last factor are misprints).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def smooth_step(x: Expr) -> Expr:
 
 
 def project(y: Expr, q_hat: Expr, q_bar: Expr, q_tilde: Expr, delta: Expr) -> Expr:
-    """Proj_{q_bar, q_tilde}(y, q_hat) of (28a), Remark 6.1 with ERRATA 2; y is the unprojected update."""
+    """Proj_{q_bar, q_tilde}(y, q_hat) of (28a), Remark 6.1 with errata 2; y is the unprojected update."""
     a = ca.dot(q_hat, y)
     s = (ca.dot(q_hat, q_hat) - q_bar**2) / (q_tilde**2 - q_bar**2)
     return y - smooth_step(s) * (a + ca.sqrt(a**2 + delta**2)) / 2.0 * q_hat / q_tilde**2
@@ -46,5 +46,5 @@ def log_vbar(v: Expr, inv_vbar: Expr) -> Expr:
 
 
 def dlog_vbar(v: Expr, inv_vbar: Expr) -> Expr:
-    """log'_Vbar(v) = 1 / (1 + v / Vbar) (ERRATA 3: not v / (1 + v / Vbar)); 1 when Vbar = inf."""
+    """log'_Vbar(v) = 1 / (1 + v / Vbar) (errata 3: not v / (1 + v / Vbar)); 1 when Vbar = inf."""
     return 1.0 / (1.0 + inv_vbar * v)

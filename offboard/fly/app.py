@@ -242,6 +242,7 @@ class Flight:
         self._control(v, ld, now)
 
     def _control(self, v: _Sample, ld: _Sample, now: float) -> None:
+        assert self.t0_ms is not None, "the law runs from t = 0 on (see _answer)"
         t = (v.stamp_ms - self.t0_ms) * 1e-3
         z = frames.slung_state(ld.state, v.state)
         try:
@@ -255,13 +256,17 @@ class Flight:
         predicted = self._predicted_tension(z, period.u, period.xi)
         truth = self.truth
         true_tension = self.tm.tension_n if truth is not None else None
-        known = truth is not None and truth.d is not None
+        d_true: np.ndarray | None = None
+        D_true: np.ndarray | None = None
+        v6: float | None = None
+        if truth is not None and truth.d is not None:  # constant winds: the disturbances are known
+            assert truth.D is not None, "GroundTruth knows d and D together (see GroundTruth.of_sitl)"
+            d_true, D_true = truth.d, truth.D
+            v6 = self.ctrl.lyapunov(z, period.xi, period.jet, truth.d, truth.D)
         self.log.record(LogSample(
             t=t, z=z, p_star=period.jet, u_enu=period.u, xi=period.xi, setpoint_ned=sent.setpoint_ned,
-            thrust_body_frd=sent.thrust_body_frd, d_true=truth.d if known else None,
-            D_true=truth.D if known else None, tension_true=true_tension,
-            slack_true=None if true_tension is None else true_tension <= 0, tension_predicted=predicted,
-            v6=self.ctrl.lyapunov(z, period.xi, period.jet, truth.d, truth.D) if known else None,
+            thrust_body_frd=sent.thrust_body_frd, d_true=d_true, D_true=D_true, tension_true=true_tension,
+            slack_true=None if true_tension is None else true_tension <= 0, tension_predicted=predicted, v6=v6,
             link=LinkHealth(rx=self.link.stats.rx, tx=self.link.stats.tx, setpoints_sent=self.setpoints_sent,
                             telemetry_gaps=self.gaps, drops=self.link.stats.drops,
                             telemetry_age_s=now - v.wall_s, loop_period_s=loop_period, failsafe=None)))

@@ -145,6 +145,14 @@ class Link:
         return self.codec.srcComponent
 
     @classmethod
+    def over(cls, transport: Any, system_id: int = 1, component_id: int = 191) -> "Link":
+        """A link over any datagram transport (``sendto(data, addr)``, ``close()``), such as an in-memory one in
+        tests; received datagrams are handed to :meth:`feed`."""
+        link = cls(Endpoint("udpin", "memory", 0), system_id, component_id)
+        link._transport, link.peer = transport, ("memory", 0)
+        return link
+
+    @classmethod
     async def open(cls, url: str, system_id: int = 1, component_id: int = 191) -> "Link":
         """Open the endpoint of the URL (udpin binds HOST:PORT; udpout sends to it from a free port)."""
         endpoint = Endpoint.parse(url)

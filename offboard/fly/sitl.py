@@ -46,6 +46,7 @@ async def start_bridge(mission_path: str | None, overrides: list[str], port: int
     stderr_path.parent.mkdir(parents=True, exist_ok=True)
     with open(stderr_path, "wb") as err:
         process = await asyncio.create_subprocess_exec(*args, stdout=asyncio.subprocess.PIPE, stderr=err)
+    assert process.stdout is not None, "stdout is a pipe"
     try:
         line = await asyncio.wait_for(process.stdout.readline(), BRIDGE_START_TIMEOUT_S)
     except TimeoutError:
@@ -71,6 +72,7 @@ async def fly_in_sitl(m: mission_mod.Mission, mission_path: str | None, override
                       log_path: Path, quiet: bool = False) -> app.FlightResult:
     """Start the bridge, fly the mission against it over UDP, stop the bridge."""
     vehicle_link = await link.Link.open("udpin:127.0.0.1:0", m.link.system_id, m.link.component_id)
+    assert vehicle_link.local is not None, "an open link is bound"
     stderr_path = log_path.with_suffix(".sitl.txt")
     try:
         process = await start_bridge(mission_path, overrides, vehicle_link.local[1], lockstep, stderr_path)

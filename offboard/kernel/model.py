@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 GRAVITY_M_S2 = 9.81
 E3 = np.array([0.0, 0.0, 1.0])
@@ -102,7 +102,7 @@ def tension(params: Params, z: Array, u: Array, w: Array, W: Array) -> Array:
 
 
 def dynamics(params: Params, z: Array, u: Array, w: Array, W: Array) -> Array:
-    """The vector field Z_{w,W}(z, u) of (4) (with the layout of ERRATA 9): returns dz/dt."""
+    """The vector field Z_{w,W}(z, u) of (4) (with the layout of errata 9): returns dz/dt."""
     M, m, l, g = params.M, params.m, params.l, params.g
     p, P, v, V = split(z)
     T = tension(params, z, u, w, W)[..., None]
@@ -112,7 +112,7 @@ def dynamics(params: Params, z: Array, u: Array, w: Array, W: Array) -> Array:
     return np.concatenate([v, V, vdot, Vdot], axis=-1)
 
 
-def disturbances(params: Params, w: Array, W: Array) -> tuple[Array, Array]:
+def disturbances(params: Params, w: ArrayLike, W: ArrayLike) -> tuple[Array, Array]:
     """The canonical disturbances (d, D) of (11), m/s**2: d = w/m and D = M/(M+m) (W/M - w/m)."""
     M, m = params.M, params.m
     w, W = np.asarray(w, dtype=float), np.asarray(W, dtype=float)

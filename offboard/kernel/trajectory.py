@@ -38,7 +38,9 @@ class TrajectoryError(ValueError):
 class Trajectory(Protocol):
     """A desired load trajectory; ``period_s`` is None when it is not periodic."""
 
-    period_s: float | None
+    @property
+    def period_s(self) -> float | None:  # read-only here, so a float, a None or a frozen field all conform
+        ...
 
     def jet(self, t: float | ArrayLike, order: int = MAX_ORDER) -> Array:
         """Derivatives 0..order of p_* at t: shape (order+1, 3), or (order+1, N, 3) for N times."""
@@ -119,8 +121,8 @@ class Lemniscate:
         # The control loop asks for one time at a time: call through preallocated buffers (no conversions).
         self._t, self._out = np.zeros(1), np.zeros(3 * (MAX_ORDER + 1))
         self._buffer, self._trigger = self._f.buffer()
-        self._buffer.set_arg(0, memoryview(self._t))
-        self._buffer.set_res(0, memoryview(self._out))
+        self._buffer.set_arg(0, self._t.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
+        self._buffer.set_res(0, self._out.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
 
     def jet(self, t: float | ArrayLike, order: int = MAX_ORDER) -> Array:
         _check_order(order)

@@ -170,8 +170,9 @@ class FlightLog:
         self._file = _DirectFile(path)
         # Chunks are finished here, after whole records (mcap's own size limit is only a backstop), so that a
         # crash never leaves half a control period behind.
-        self._writer = Writer(self._file, chunk_size=4 * chunk_size, compression=CompressionType.ZSTD,
-                              index_types=INDEX_TYPES)
+        # mcap annotates a file object but uses only write, tell, flush and close, which _DirectFile has.
+        self._writer = Writer(self._file,  # type: ignore[arg-type]
+                              chunk_size=4 * chunk_size, compression=CompressionType.ZSTD, index_types=INDEX_TYPES)
         self._chunk_size = chunk_size
         self._chunk_bytes = 0
         self._writer.start(profile="", library=f"slungload {__version__}")
@@ -297,13 +298,12 @@ class FlightLog:
             self._put("/lyapunov", ns, {"t": t, "V6": float(sample.v6)})
         if sample.link is not None:
             h = sample.link
+            period = None if h.loop_period_s is None else float(h.loop_period_s)
             row = {"t": t, "rx": int(h.rx), "tx": int(h.tx), "setpoints_sent": int(h.setpoints_sent),
                    "telemetry_age_s": None if h.telemetry_age_s is None else float(h.telemetry_age_s),
                    "drops": int(h.drops), "telemetry_gaps": int(h.telemetry_gaps),
-                   "loop_period_s": None if h.loop_period_s is None else float(h.loop_period_s),
-                   "failsafe": h.failsafe}
+                   "loop_period_s": period, "failsafe": h.failsafe}
             self._put("/link", ns, row)
-            period = row["loop_period_s"]
             if period is not None and not math.isfinite(period):
                 row = {**row, "loop_period_s": None}
             self._columns.link[t] = row

@@ -102,7 +102,7 @@ class CableSlackError(LoopAborted):
 
 
 def plant_field(z: ca.SX, u: ca.SX, w: ca.SX, W: ca.SX, plant: ca.SX) -> ca.SX:
-    """The rigid plant (4) with the tension (5) (ERRATA 9 layout) as a CasADi expression; plant = (M, m, l, g).
+    """The rigid plant (4) with the tension (5) (errata 9 layout) as a CasADi expression; plant = (M, m, l, g).
     The same equations as offboard.model.dynamics (a test checks they agree)."""
     M, m, l, g = plant[0], plant[1], plant[2], plant[3]
     p, P, v, V = z[0:3], z[3:6], z[6:9], z[9:12]
@@ -277,7 +277,7 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, progress: Prog
     start = time.perf_counter()
     period = 1.0 / rate_hz
     n = int(math.floor(duration * rate_hz + 1e-9)) + 1
-    t = np.arange(n) * period
+    t = np.arange(n, dtype=np.float64) * period
     zs, xis, us = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 3))
     z = run.z0.copy()
     control = ControlPeriod(run.ctrl, run.traj, run.xi0)

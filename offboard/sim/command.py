@@ -49,7 +49,9 @@ def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoo
     traj = trajectory_from_mission(m.trajectory)
     jets = traj.jet(result.t_s, 4)
     slack = _slack(result)
-    ctrl = Controller.from_mission(m) if result.d_true is not None else None
+    # The true disturbances (d, D), known for constant winds: the closed loop sets both or neither.
+    known = None if result.d_true is None or result.D_true is None else (result.d_true, result.D_true)
+    ctrl = Controller.from_mission(m) if known is not None else None
     scene_path = path_points(traj, m.sim.duration_s)
     with FlightLog.open(path, m.table, output=m.vehicle.output, desired_path_m=scene_path) as log:
         mode = f"sampled at {rate_hz:g} Hz" if rate_hz else "continuous-time law"
@@ -58,8 +60,8 @@ def _write_log(path: Path, m: mission_mod.Mission, result: closed_loop.ClosedLoo
             log.record(LogSample(t=float(t), z=result.z[k], p_star=jets[:, k], u_enu=result.u[k], xi=result.xi[k],
                                  d_true=result.d_true, D_true=result.D_true,
                                  tension_true=float(result.tension_n[k]), slack_true=bool(slack[k]),
-                                 v6=None if ctrl is None else ctrl.lyapunov(result.z[k], result.xi[k], jets[:, k],
-                                                                            result.d_true, result.D_true),
+                                 v6=None if ctrl is None or known is None
+                                 else ctrl.lyapunov(result.z[k], result.xi[k], jets[:, k], *known),
                                  wall_s=result.wall_s * (k + 1) / len(result.t_s)))
         if failsafe:
             log.event(float(result.t_s[-1]), "error", f"aborted: {failsafe}")

@@ -8,7 +8,7 @@ of CRC_EXTRA, so the checksum seed stays 49), and :class:`Codec` decodes it back
 from __future__ import annotations
 
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -36,7 +36,7 @@ class SetAttitudeTargetThrustBody(mavlink.MAVLink_set_attitude_target_message):
 
     def __init__(self, time_boot_ms: int, target_system: int, target_component: int, type_mask: int,
                  q: Sequence[float], body_roll_rate: float, body_pitch_rate: float, body_yaw_rate: float,
-                 thrust: float, thrust_body: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+                 thrust: float, thrust_body: Iterable[float] = (0.0, 0.0, 0.0)) -> None:
         super().__init__(time_boot_ms, target_system, target_component, type_mask, q, body_roll_rate,
                          body_pitch_rate, body_yaw_rate, thrust)
         self._fieldnames = SetAttitudeTargetThrustBody.fieldnames
@@ -71,6 +71,8 @@ class Codec(mavlink.MAVLink):
     :meth:`fast_frame` builds the same bytes from the payload values, without a message object.
     """
 
+    seq: int  # set by pymavlink's MAVLink.__init__; declared here because this class advances it
+
     def __init__(self, system_id: int, component_id: int) -> None:
         super().__init__(None, srcSystem=system_id, srcComponent=component_id)
         self.robust_parsing = True
@@ -81,7 +83,7 @@ class Codec(mavlink.MAVLink):
         self.seq = (self.seq + 1) % 256
         return data
 
-    def fast_frame(self, msg_type: type, *values: float) -> bytes:
+    def fast_frame(self, msg_type: type[mavlink.MAVLink_message], *values: float) -> bytes:
         """An unsigned MAVLink 2 frame of msg_type from its payload values in wire order, arrays flattened.
 
         Byte for byte what ``frame(msg_type(...))`` gives (trailing zeros of the payload stripped, CRC_EXTRA

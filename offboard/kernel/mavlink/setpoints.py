@@ -47,7 +47,7 @@ def force_to_thrust_body(force_enu_n: Array, yaw_deg: float, max_thrust_n: Seque
     return q, force_frd / np.asarray(max_thrust_n, dtype=float)
 
 
-def thrust_body_to_force_ned(q_wxyz: Array, thrust_body: Array, max_thrust_n: Sequence[float]) -> Array:
+def thrust_body_to_force_ned(q_wxyz: Array, thrust_body: Array, max_thrust_n: Sequence[float] | Array) -> Array:
     """The world force (NED, newtons) of a normalised body thrust at attitude q."""
     return frames.frd_to_ned(np.asarray(thrust_body, dtype=float) * np.asarray(max_thrust_n, dtype=float), q_wxyz)
 
@@ -69,7 +69,7 @@ def thrust_body_setpoint(force_enu_n: Array, yaw_deg: float, max_thrust_n: Seque
     thrust_body = np.clip(thrust_body, -1.0, 1.0)
     return SetAttitudeTargetThrustBody(int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component,
                                        px4.ATTITUDE_THRUST_BODY_MASK, [float(v) for v in q], 0.0, 0.0, 0.0,
-                                       float(min(1.0, np.linalg.norm(thrust_body))), thrust_body)
+                                       min(1.0, float(np.linalg.norm(thrust_body))), thrust_body)
 
 
 def acceleration_setpoint(force_enu_n: Array, accel_mass_kg: float, time_boot_ms: int, target_system: int,
@@ -93,7 +93,9 @@ class Sent:
 class OutputMode(Protocol):
     """How the force reaches the autopilot: ``setpoint(force_enu_n, time_boot_ms, target) -> (message, sent)``."""
 
-    name: str
+    @property
+    def name(self) -> str:  # read-only, as the frozen dataclasses below have it
+        ...
 
     def setpoint(self, force_enu_n: Array, time_boot_ms: int,
                  target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]: ...
