@@ -98,17 +98,16 @@ def test_estimate_out_of_its_ball_is_a_domain_error() -> None:
 
 
 def test_divergent_sampled_loop_stops_with_the_samples_so_far() -> None:
-    """At 1 Hz the held force destabilises the loop; the run ends with a typed error, not a traceback: on the
-    rigid plant (4) the state diverges, on the bridge's plant the cable goes slack first."""
-    m = mission.load(BASELINE, ["plant.cable_model=rigid", "sim.max_slack_s=1000"])
-    with pytest.raises(closed_loop.ControllerDomainError) as info:
-        closed_loop.simulate_sampled(m, 1.0, duration_s=60.0)
-    result = info.value.result
-    assert "not finite" in info.value.reason or "diverged" in info.value.reason
-    assert 0 < result.t_s.size < 60 and result.t_s[-1] < info.value.t_s
-    with pytest.raises(closed_loop.CableSlackError) as slack:
-        closed_loop.simulate_sampled(mission.load(BASELINE), 1.0, duration_s=60.0)
-    assert "slack" in slack.value.reason and slack.value.t_s < 60 and slack.value.result.slack is not None
+    """At 1 Hz the held force destabilises the loop; the run ends with a typed error and the samples so far, not
+    a traceback: the cable goes slack (the hybrid model), or its tension negative (the rigid model (4)), for
+    longer than sim.max_slack_s, before the state diverges."""
+    for cable in ("hybrid", "rigid"):
+        with pytest.raises(closed_loop.CableSlackError) as slack:
+            closed_loop.simulate_sampled(mission.load(BASELINE, [f"plant.cable_model={cable}"]), 1.0,
+                                         duration_s=60.0)
+        result = slack.value.result
+        assert "slack" in slack.value.reason and slack.value.t_s < 60 and result.slack is not None
+        assert 0 < result.t_s.size < 60 and result.t_s[-1] < slack.value.t_s
 
 
 def test_plant_field_matches_offboard_model(rng: np.random.Generator) -> None:
