@@ -85,6 +85,7 @@ def test_two_lockstep_flights_of_a_mission_are_identical(tmp_path):
                                                                        if k not in varying}
 
 
+@pytest.mark.slow
 def test_fly_with_no_mission_flies_the_embedded_default(tmp_path):
     out = run_cli("fly", "--duration", "2", "--metrics", "m.json", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
@@ -102,6 +103,7 @@ def test_fly_with_no_mission_flies_the_embedded_default(tmp_path):
     assert {("SET_ATTITUDE_TARGET", 191), ("ODOMETRY", 25), ("LOCAL_POSITION_NED", 1), ("COMMAND_ACK", 1)} <= seen
 
 
+@pytest.mark.slow
 def test_acceleration_output_flies_too(tmp_path):
     out = run_cli("fly", str(BASELINE), "--duration", "3", "--quiet", "--set", "vehicle.output=acceleration",
                   "--metrics", "m.json", "--log", "a.mcap", cwd=tmp_path)
@@ -190,6 +192,7 @@ def fly_against(tmp_path: Path, peer: FakeAutopilot | None, port: int, *extra: s
             peer.join(5)
 
 
+@pytest.mark.slow
 def test_no_heartbeat_ends_with_exit_1_and_a_reason(tmp_path):
     out = fly_against(tmp_path, None, free_port())
     assert out.returncode == 1 and "no HEARTBEAT" in out.stderr
@@ -197,6 +200,7 @@ def test_no_heartbeat_ends_with_exit_1_and_a_reason(tmp_path):
     assert read_stream(tmp_path / "f.mcap").complete
 
 
+@pytest.mark.slow
 def test_arming_refused_ends_with_exit_1_and_disarmed(tmp_path):
     port = free_port()
     peer = FakeAutopilot(port, refuse="arm")
@@ -206,6 +210,7 @@ def test_arming_refused_ends_with_exit_1_and_disarmed(tmp_path):
     assert not any(c == mav.MAV_CMD_DO_SET_MODE for c, _ in peer.commands)
 
 
+@pytest.mark.slow
 def test_offboard_refused_disarms_and_ends_with_exit_1(tmp_path):
     port = free_port()
     peer = FakeAutopilot(port, refuse="offboard")
@@ -214,6 +219,7 @@ def test_offboard_refused_disarms_and_ends_with_exit_1(tmp_path):
     assert peer.commands[-1] == (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_RESULT_ACCEPTED) and not peer.armed
 
 
+@pytest.mark.slow
 def test_telemetry_lost_in_flight_is_a_failsafe_with_exit_3(tmp_path):
     port = free_port()
     peer = FakeAutopilot(port, silent_after_offboard_s=1.0)
@@ -229,6 +235,7 @@ def test_telemetry_lost_in_flight_is_a_failsafe_with_exit_3(tmp_path):
     assert review.returncode == 0 and json.loads((tmp_path / "r.json").read_text())["failsafe"] == metrics["failsafe"]
 
 
+@pytest.mark.slow
 def test_sitl_bridge_killed_mid_flight_leaves_a_readable_log(tmp_path):
     """The bridge's process dies (kill -9) in a lockstep flight: the app holds, exits 3, and its log is whole."""
     log = tmp_path / "k.mcap"
@@ -298,6 +305,7 @@ def test_hover_equilibrium_force_on_the_wire(output):
         assert np.allclose(setpoints.acceleration_ned_to_force(accel, m.autopilot.accel_mass_kg), force_ned, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_slungload_sitl_alone_speaks_px4_to_a_listening_peer(tmp_path):
     """`slungload sitl --connect` sends first, as PX4's SITL does toward an offboard API on 14540."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
@@ -321,6 +329,7 @@ def test_slungload_sitl_alone_speaks_px4_to_a_listening_peer(tmp_path):
     assert bridge.returncode == 0 and json.loads(out.splitlines()[-1])["sitl"] == "done"
 
 
+@pytest.mark.slow
 def test_kill_9_of_the_flying_app_leaves_a_log_that_recovers(tmp_path):
     """kill -9 of `slungload fly` mid-flight: every complete chunk streams, and `review --recover` makes an
     indexed file the official reader opens."""
@@ -354,6 +363,7 @@ def test_kill_9_of_the_flying_app_leaves_a_log_that_recovers(tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["duration_s"] == pytest.approx(t[-1])
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_flight_holds_and_keeps_a_complete_log(tmp_path):
     log = tmp_path / "int.mcap"
     app = subprocess.Popen([*SLUNGLOAD, "fly", str(BASELINE), "--duration", "60", "--quiet", "--log", str(log)],

@@ -139,6 +139,7 @@ def hover_answer(mission):
     return answer
 
 
+@pytest.mark.slow
 def test_heartbeats_at_one_hz_from_a_px4_and_its_load() -> None:
     async def main(port: int) -> None:
         peer = await Peer.connect(port)
@@ -159,6 +160,7 @@ def test_heartbeats_at_one_hz_from_a_px4_and_its_load() -> None:
         asyncio.run(main(ready["port"]))
 
 
+@pytest.mark.slow
 def test_offboard_refused_without_a_setpoint_stream_and_accepted_with_one() -> None:
     mission = load(None)
 
@@ -200,6 +202,7 @@ def test_offboard_refused_without_a_setpoint_stream_and_accepted_with_one() -> N
 
 
 @pytest.mark.parametrize("action", ["hold", "land"])
+@pytest.mark.slow
 def test_failsafe_when_setpoints_stop(action: str) -> None:
     """Lockstep: the failsafe's STATUSTEXT comes with the telemetry of the step COM_OF_LOSS_T after the last
     setpoint, and the vehicle then holds (stays) or lands (descends)."""
@@ -263,6 +266,7 @@ def test_force_setpoints_refused_like_px4_unless_enabled(accept: bool) -> None:
         asyncio.run(main(ready["port"]))
 
 
+@pytest.mark.slow
 def test_requests_message_intervals_timesync_and_the_load_stream() -> None:
     mission = load(None)
 
@@ -352,6 +356,7 @@ def lockstep_run(overrides: tuple[str, ...], seconds: float) -> list[tuple[int, 
     return [item for item in out if item[0] <= seconds * 1000]
 
 
+@pytest.mark.slow
 def test_lockstep_is_deterministic() -> None:
     """Two lockstep flights with noise, attitude lag and a state-feedback answer: the same states, stamp by stamp."""
     overrides = ("plant.position_noise_m=0.01", "plant.attitude_time_constant_s=0.05",
@@ -438,6 +443,7 @@ def test_attitude_follows_its_setpoint_first_order_and_the_force_turns_with_it()
     assert np.allclose(force, expected, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_faults_and_sensor_noise_over_udp() -> None:
     """Before the flight the state is frozen, so what scatters in the reports is the sensor noise alone."""
     sigma = 0.05

@@ -140,7 +140,7 @@ def test_fast_gain_set_tracks_to_millimetres(rate_hz: float | None) -> None:
     RMS error over the last 20 s below 5 mm, in continuous time and sampled at 250 Hz as the app runs."""
     m = mission.load(BASELINE, ["controller.gain_set=fast"])
     assert m.controller.k_dT == mission.GAIN_SETS["fast"]["k_dT"]
-    r = closed_loop.simulate_sampled(m, rate_hz)
+    r = closed_loop.simulate_continuous(m) if rate_hz is None else closed_loop.simulate_sampled(m, rate_hz)
     assert rms_last(r) < 0.005 and r.error_m[-1] < 0.005
     assert r.tension_n.min() > 0.0
     assert_in_balls(r, m.controller)

@@ -33,6 +33,7 @@ def test_hover_equilibrium_input():
     assert np.allclose(u, (PAPER.M + PAPER.m) * PAPER.g * E3 - (W + w))
 
 
+@pytest.mark.slow
 def test_feasibility_of_the_papers_lemniscate():
     feas = feasibility(TRAJECTORIES["lemniscate"], PAPER, np.array([0.2774687, 0, -0.2774687]), 60.0)
     ts = np.linspace(0, 12, 400001)

@@ -51,6 +51,7 @@ async def first(generator, predicate, timeout_s: float):
         await generator.aclose()
 
 
+@pytest.mark.slow
 def test_mavsdk_sees_px4_arms_flies_offboard_acceleration_and_disarms() -> None:
     port = free_udp_port()
 
@@ -130,6 +131,7 @@ class MavProxy:
                 stream.close()
 
 
+@pytest.mark.slow
 def test_mavproxy_connects_and_switches_modes(tmp_path: Path) -> None:
     port = free_udp_port()
     proxy = MavProxy(port, tmp_path)

@@ -222,6 +222,7 @@ def test_metadata_holds_mission_versions_and_git_revision(flight_log: tuple[Path
     assert meta["log"]["xi_layout"].startswith("d_T[0:3]")
 
 
+@pytest.mark.slow
 def test_typescript_reader_agrees(flight_log: tuple[Path, list], node_reader: Path) -> None:
     path, _ = flight_log
     seen = official(path)
@@ -237,6 +238,7 @@ def test_typescript_reader_agrees(flight_log: tuple[Path, list], node_reader: Pa
     assert node_read(node_reader, "stream", path)["done"] is True
 
 
+@pytest.mark.slow
 def test_pymcap_doctor_passes(flight_log: tuple[Path, list]) -> None:
     done = doctor(flight_log[0])
     assert done.returncode == 0, done.stdout + done.stderr
@@ -290,6 +292,7 @@ with FlightLog.open(sys.argv[1], MISSION_TABLE) as log:
 """
 
 
+@pytest.mark.slow
 def test_kill_9_keeps_every_complete_chunk_and_recover_indexes_them(tmp_path: Path, node_reader: Path) -> None:
     log, progress = tmp_path / "killed.mcap", tmp_path / "progress"
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(log), str(progress), str(TESTS.parent)])
@@ -347,6 +350,7 @@ def real_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 @pytest.mark.parametrize("kind", ["sim", "fly"])
+@pytest.mark.slow
 def test_product_logs_open_in_every_reader(real_logs: dict[str, Path], kind: str, node_reader: Path) -> None:
     """The official reader, the TypeScript @mcap/core (indexed and streaming) and pymcap-cli doctor agree on
     the channels, schemas and message counts of a real flight log."""

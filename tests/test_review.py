@@ -89,6 +89,7 @@ def test_review_equals_the_flights_metrics(fly_log: tuple[Path, list[LogSample],
     assert relative_difference(direct, again) <= 1e-9
 
 
+@pytest.mark.slow
 def test_review_without_metadata(fly_log: tuple[Path, list[LogSample], dict], tmp_path: Path) -> None:
     path, _, at_flight = fly_log
     bare = tmp_path / "bare.mcap"
@@ -125,6 +126,7 @@ def test_review_of_a_truncated_log(fly_log: tuple[Path, list[LogSample], dict], 
     assert relative_difference(direct, again) <= 1e-9
 
 
+@pytest.mark.slow
 def test_figures_are_written(fly_log: tuple[Path, list[LogSample], dict], tmp_path: Path) -> None:
     review(fly_log[0], plots_dir=tmp_path)
     for name in FIGURES:

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from offboard.log.reader import iter_topic, read_stream
 
@@ -18,6 +19,7 @@ def sim(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_lyapunov_function_decreases_along_the_logged_closed_loop(tmp_path):
     """Theorem 7.18: V_6 is non-increasing along the closed loop (84); the log carries it, recomputed from the
     controller at each sample with the true disturbances."""
@@ -55,6 +57,7 @@ def test_bad_rate_is_bad_input(tmp_path):
     assert out.returncode == 2 and "--rate" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_review_overlays_a_sweep(tmp_path):
     """Fig. 7i-like overlay: two excitation periods reviewed together."""
     for period in (12, 6):
