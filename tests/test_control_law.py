@@ -121,7 +121,7 @@ def test_canonical_pieces_agree_with_offboard_canonical(rng: np.random.Generator
     u = law.input_map(c["n"], c["omega"], T, tau, prm)
     s = law.build()
     e_dot, nu_dot = law._canonical({"nu": c["nu"], "n": c["n"], "g0": c["g0"]}, T, d, D)
-    p_phi = law.Params(prm).phi(c["n"])
+    p_phi = law.SymbolicParams(prm).phi(c["n"])
     omega_dot = ca.mtimes(law.proj_perp(c["n"]), tau + ca.mtimes(p_phi, D))
     f = ca.Function("f", [z, jet, prm, T, tau, d, D],
                     [ca.vertcat(c["e"], c["nu"], c["n"], c["omega"]), c["g0"], u,

@@ -55,7 +55,7 @@ def proj_perp(n: ca.SX) -> ca.SX:
 
 
 @dataclass(frozen=True)
-class Params:
+class SymbolicParams:
     """The parameter vector's entries as symbols, by name."""
 
     vector: ca.SX
@@ -96,7 +96,7 @@ class Steps:
         return ca.vertcat(*(self.x[b] for b in STEP_BLOCKS[k]))
 
 
-def _step2(x: dict[str, ca.SX], p: Params) -> ca.Function:
+def _step2(x: dict[str, ca.SX], p: SymbolicParams) -> ca.Function:
     """Steps 1-2 with a generic d and d_dot: T3d (36), n_cl (38a), omega_1 (46), V_2 (48), W_2 (49) and
     the gradients of V_2, as one Function of (x2, d, d_dot, D) so that later steps can substitute."""
     e, nu, g0, n, g1 = (x[b] for b in STEP_BLOCKS[2])
@@ -135,7 +135,7 @@ def build(printed_73c: bool = False) -> Steps:
     x = {b: ca.SX.sym(b, 3) for b in X6_BLOCKS}
     d, D, g3 = ca.SX.sym("d", 3), ca.SX.sym("D", 3), ca.SX.sym("g3", 3)
     prm = ca.SX.sym("prm", len(PARAM_NAMES))
-    p = Params(prm)
+    p = SymbolicParams(prm)
     e, nu, g0, n, g1 = (x[b] for b in STEP_BLOCKS[2])
     d_T, D_T, omega, g2, d_tau, D_tau = (x[b] for b in X6_BLOCKS[5:])
     step2 = _step2(x, p)
@@ -222,14 +222,14 @@ def canonical_from_physical(z: ca.SX, jet: ca.SX, prm: ca.SX) -> dict[str, ca.SX
     r = P_ - p_
     length = ca.norm_2(r)
     n = r / length
-    g = Params(prm).g
+    g = SymbolicParams(prm).g
     return {"e": p_ - jets[0], "nu": v_ - jets[1], "n": n, "omega": ca.cross(n, V_ - v_) / length,
             "g0": jets[2] + g * ca.DM([0, 0, 1]), "g1": jets[3], "g2": jets[4]}
 
 
 def input_map(n: ca.SX, omega: ca.SX, T: ca.SX, tau: ca.SX, prm: ca.SX) -> ca.SX:
     """nu_x(T, tau) of (10) with the controller's (M, m, l): the vehicle's force, N."""
-    p = Params(prm)
+    p = SymbolicParams(prm)
     return ((p.m + p.M) * T - p.M * p.l * ca.dot(omega, omega)) * n - p.M * p.l * ca.cross(n, tau)
 
 
