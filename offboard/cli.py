@@ -1,7 +1,9 @@
 """The ``slungload`` command.
 
 Exit codes (docs/interface.md): 0 success, 2 bad input (one line on stderr naming the file, the key and why),
-3 a flight aborted by a failsafe (log and metrics still written), 1 anything else. Every error the project raises
+3 a flight aborted by a failsafe (log and metrics still written), 1 anything else (also Ctrl-C or SIGTERM in a
+flight: HOLD is sent, the log says "interrupted"). A flight whose files would overwrite the mission, each other or
+an existing file is refused before it starts (exit 2). Every error the project raises
 derives from :class:`offboard.kernel.errors.SlungloadError` and carries its exit code; :func:`main` is the one
 place that turns them into a line on stderr and that code.
 """
@@ -11,14 +13,19 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import signal
 import sys
+from collections.abc import Coroutine
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import NoReturn, Sequence
+from typing import Any, NoReturn, Sequence, TypeVar
 
 from offboard import console, preflight
 from offboard.kernel import mission as mission_mod
 from offboard.kernel.errors import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_FAILSAFE, EXIT_OK, BadInput, SlungloadError
+from offboard.kernel.mavlink import signing
+
+CONNECT_MISSION = "mission"  # fly --connect without a URL, or with this word: the mission's link.url
 
 
 class _Parser(argparse.ArgumentParser):
@@ -86,12 +93,14 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_sim(args: argparse.Namespace) -> int:
     overrides = args.overrides + ([f"sim.duration_s={args.duration!r}"] if args.duration is not None else [])
     m, _ = load_checked(args.mission, overrides)
-    if args.rate is not None and not args.rate > 0:
-        raise BadInput(f"--rate: must be > 0 Hz, got {args.rate}")
+    if args.rate is not None and not 0 < args.rate <= MAX_RATE_HZ:
+        raise BadInput(f"--rate: must be in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate}")
+    if args.log:
+        refuse_overwriting_the_mission({"--log": Path(args.log)}, args.mission)
     from offboard.sim import command as simulation
 
     outcome = simulation.run(m, rate_hz=args.rate, log_path=args.log, quiet=args.quiet)
-    console.write_metrics(args.metrics, outcome.metrics)
+    write_metrics_soft(args.metrics, outcome.metrics)
     if not args.quiet:
         console.summary(outcome.metrics)
         if outcome.log_path:
@@ -140,16 +149,21 @@ def cmd_fly(args: argparse.Namespace) -> int:
         raise BadInput("--connect flies a real autopilot: --sitl, --lockstep and --realtime do not apply")
     if args.load_connect and not args.connect:
         raise BadInput("--load-connect needs --connect")
+    if args.connect and args.connect.endswith(".toml"):
+        raise BadInput(f"--connect {args.connect}: a URL, not a mission (give the mission before --connect)")
+    signing.key_of(m)  # a bad key file is refused before anything starts
     from offboard.fly import app, sitl
 
-    log_path = Path(args.log) if args.log else default_log_path(m)
+    in_sitl = not args.connect
+    log_path = Path(args.log) if args.log else default_log_path(m, sitl=in_sitl)
+    check_log_paths(log_path, args.mission, args.metrics, sitl=in_sitl)
     if args.connect:
-        result = asyncio.run(app.fly(m, args.connect, load_url=args.load_connect, log_path=log_path,
-                                     quiet=args.quiet))
+        url = m.link.url if args.connect == CONNECT_MISSION else args.connect
+        result = run_flight(app.fly(m, url, load_url=args.load_connect, log_path=log_path, quiet=args.quiet))
     else:
-        result = asyncio.run(sitl.fly_in_sitl(m, args.mission, overrides, lockstep=not args.realtime,
-                                              log_path=log_path, quiet=args.quiet))
-    console.write_metrics(args.metrics, result.metrics)
+        result = run_flight(sitl.fly_in_sitl(m, args.mission, overrides, lockstep=not args.realtime,
+                                             log_path=log_path, quiet=args.quiet))
+    write_metrics_soft(args.metrics, result.metrics)
     figure = summary_figure(log_path)
     if not args.quiet:
         console.summary(result.metrics)
@@ -166,21 +180,116 @@ def summary_figure(log_path: Path) -> Path | None:
 
     try:
         return review.summary(review.load(log_path), log_path.with_suffix(".png"))
-    except (LogError, ValueError):
+    except (LogError, ValueError, OSError):  # no flight in it, a log cut short by a full disk, no room for a PNG
         return None
 
 
-def default_log_path(m: mission_mod.Mission) -> Path:
-    """flights/<UTC time>-<mission name>.mcap in the working directory."""
+MAX_RATE_HZ = 10000.0
+LOG_DIRECTORY = Path("flights")
+T = TypeVar("T")
+
+
+def run_flight(flight: Coroutine[Any, Any, T]) -> T:
+    """asyncio.run for a flight, with SIGTERM (systemd, docker stop) taken as Ctrl-C is: the flight's task is
+    cancelled, the app sends HOLD and says why in the log, and the command ends "interrupted" (exit 1)."""
+    async def main() -> T:
+        task, loop = asyncio.current_task(), asyncio.get_running_loop()
+        assert task is not None, "main() runs as asyncio.run's task"
+        try:
+            loop.add_signal_handler(signal.SIGTERM, task.cancel, "SIGTERM")
+        except (NotImplementedError, RuntimeError, ValueError):  # no signals here (not the main thread)
+            pass
+        try:
+            return await flight
+        finally:
+            try:
+                loop.remove_signal_handler(signal.SIGTERM)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass
+
+    try:
+        return asyncio.run(main())
+    except asyncio.CancelledError:  # cancelled by SIGTERM (SIGINT makes asyncio.run raise KeyboardInterrupt)
+        raise KeyboardInterrupt from None
+
+
+def flight_files(log_path: Path, *, sitl: bool) -> dict[str, Path]:
+    """Every file a flight writes, by what it is: the log, the raw stream beside it, the summary figure, and in
+    the SITL the bridge's output."""
+    files = {"the log": log_path, "its .tlog": log_path.with_suffix(".tlog"),
+             "its summary figure": log_path.with_suffix(".png")}
+    if sitl:
+        files["the bridge's output"] = log_path.with_suffix(".sitl.txt")
+    return files
+
+
+def _taken(path: Path) -> bool:
+    return path.exists() or path.is_symlink()
+
+
+def refuse_overwriting_the_mission(files: dict[str, Path], mission_path: str | None) -> None:
+    """BadInput if one of files is the mission file itself."""
+    if mission_path is None:
+        return
+    mission = Path(mission_path)
+    for what, path in files.items():
+        same = path.resolve() == mission.resolve() or (
+            _taken(path) and mission.exists() and os.path.samefile(path, mission))
+        if same:
+            raise BadInput(f"{path}: {what} would overwrite the mission file {mission_path}")
+
+
+def check_log_paths(log_path: Path, mission_path: str | None, metrics_path: str | None, *, sitl: bool) -> None:
+    """Refuse (exit 2, before anything starts) a flight whose files would overwrite the mission, each other (a log
+    named .tlog or .png is its own companion), or a file that exists (the metrics excepted: they are rewritten)."""
+    files = flight_files(log_path, sitl=sitl)
+    if metrics_path:
+        files["the metrics (--metrics)"] = Path(metrics_path)
+    refuse_overwriting_the_mission(files, mission_path)
+    seen: dict[Path, str] = {}
+    for what, path in files.items():
+        resolved = path.resolve()
+        if resolved in seen:
+            raise BadInput(f"--log {log_path}: {what} would be {path}, which is also {seen[resolved]}")
+        seen[resolved] = what
+        if what != "the metrics (--metrics)" and _taken(path):
+            raise BadInput(f"--log {log_path}: {what} {path} exists; it is not overwritten (give another --log)")
+
+
+def default_log_path(m: mission_mod.Mission, *, sitl: bool = True) -> Path:
+    """flights/<UTC time>-<mission name>.mcap in the working directory (-2, -3, ... when that is taken); never
+    outside flights/ (the mission's name is a plain file name, :func:`offboard.kernel.mission.plain_name`)."""
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    return Path("flights") / f"{stamp}-{m.name}.mcap"
+    for k in range(1, 1000):
+        path = LOG_DIRECTORY / f"{stamp}-{m.name}{'' if k == 1 else f'-{k}'}.mcap"
+        if path.resolve().parent != LOG_DIRECTORY.resolve():
+            raise BadInput(f"{m.source}: name: {m.name!r} would put the log outside {LOG_DIRECTORY}/")
+        if not any(_taken(p) for p in flight_files(path, sitl=sitl).values()):
+            return path
+    raise BadInput(f"{LOG_DIRECTORY}/: no free log name for {stamp}-{m.name}")
+
+
+def write_metrics_soft(path: str | None, metrics: dict[str, Any]) -> None:
+    """--metrics after a run: a file that cannot be written (a full disk) is a warning; the run's code stands."""
+    try:
+        console.write_metrics(path, metrics)
+    except OSError as exc:
+        print(f"warning: --metrics {path}: cannot write: {exc.strerror or exc}", file=sys.stderr)
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
     m, _ = load_checked(args.mission, args.overrides)
+    signing.key_of(m)
     from offboard.fly import sitl
 
     return sitl.serve_alone(args.mission, args.overrides, args.listen, args.connect, args.lockstep)
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    signing.write_key(args.file)
+    print(f"wrote a new MAVLink 2 signing key to {args.file} (mode 0600); set security.signing_key_file to it on "
+          "both sides")
+    return EXIT_OK
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -211,8 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     where = p.add_mutually_exclusive_group()
     where.add_argument("--sitl", action="store_true", help="start the SITL bridge on loopback (the default)")
-    where.add_argument("--connect", metavar="URL", help="an external autopilot: udpin:HOST:PORT, "
-                       "udpout:HOST:PORT or DEVICE:BAUD")
+    where.add_argument("--connect", metavar="URL", nargs="?", const=CONNECT_MISSION,
+                       help="an external autopilot: udpin:HOST:PORT, udpout:HOST:PORT or DEVICE:BAUD; no URL (or "
+                       "the word mission): the mission's link.url")
     p.add_argument("--load-connect", metavar="URL", help="the load's state from a second link")
     clock = p.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="SITL physics steps with the app (the default)")
@@ -226,6 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true", help="step when the answering setpoint arrives")
     _add_mission_options(p)
     p.set_defaults(run=cmd_sitl)
+    p = sub.add_parser("keygen", help="write a new MAVLink 2 signing key (mode 0600) for security.signing_key_file")
+    p.add_argument("file", metavar="FILE", help="where to write it; an existing file is never overwritten")
+    p.set_defaults(run=cmd_keygen)
     p = sub.add_parser("review", help="recompute the metrics from a flight log and draw the review figures")
     p.add_argument("log", metavar="LOG.mcap", help="flight log written by sim or fly")
     p.add_argument("more", nargs="*", metavar="LOG2.mcap", help="more logs: overlay them all (a sweep)")

@@ -5,11 +5,18 @@ Errors (the law would be undefined or the mission impossible; exit 2 everywhere)
 - the load is buoyant (Remark 3.1), or the trajectory fails (6a);
 - the controller's constants are undefined: epsilon <= 0 of (36) (which also breaks (16c)), beta at or above its
   bound of Remark 7.2, projection radii not ordered (d_bound < d_hat_bound, D_bound < D_hat_bound; Definition 2);
-- a trajectory that cannot be built (waypoints).
+- a trajectory that cannot be built (waypoints);
+- a figure that comes out NaN or infinite (numbers that overflow): every comparison with it would be vacuous;
+- a quadrotor (``vehicle.kind``) whose rotors cannot carry vehicle and load with a margin: hover (in the mission's
+  winds) above 80 % of the four rotors' total thrust (``vehicle.max_rotor_thrust_n``), or at or above PX4's
+  MPC_THR_MAX; MPC_THR_MIN not below MPC_THR_MAX.
+(Non-finite and absurd values of the keys themselves are refused earlier, by :func:`offboard.kernel.mission.sane`.)
 Warnings (assumptions a mission may knowingly break; errors under ``check --strict``):
 - the simulated winds exceed the controller's bounds: sup ||d|| > d_bound or sup ||D|| > D_bound, with (d, D) of (11)
   from the plant's true parameters;
-- time-varying or turbulent winds (the law assumes constant winds), estimators off.
+- time-varying or turbulent winds (the law assumes constant winds), estimators off;
+- a quadrotor flown with ``thrust_body`` (only its z component is used: the vehicle cannot tilt), or a PX4 hover
+  thrust (``autopilot.mpc_thr_hover``) that is not the true one.
 
 The simulated winds are the mission's constant forces unless the caller samples a time-varying model (the
 models live with the simulated world, :func:`offboard.sim.world.wind_samples`; preflight stays free of it).
@@ -17,12 +24,14 @@ models live with the simulated world, :func:`offboard.sim.world.wind_samples`; p
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from offboard.kernel import mission as mission_mod
+from offboard.kernel import multirotor
 from offboard.control import double_integrator
 from offboard.control.flatness import Feasibility, feasibility
 from offboard.kernel.model import Params, constraint, disturbances, is_buoyant
@@ -83,6 +92,41 @@ def _controller_constants(m: mission_mod.Mission, feas: Feasibility, report: Rep
                                          f"{getattr(c, bound)} (projection radii, Definition 2)"))
 
 
+def _quadrotor(m: mission_mod.Mission, params: Params, w: Array, W: Array, report: Report) -> None:
+    """The rotors carry vehicle and load with a margin; PX4's thrust limits and hover belief make sense."""
+    t_max = multirotor.max_rotor_thrust_n(m)
+    total_n = multirotor.NUM_ROTORS * t_max
+    weight = (params.M + params.m) * params.g * np.array([0.0, 0.0, 1.0])
+    needed_n = float(np.linalg.norm(weight - w - W, axis=-1).max())  # hover in the winds
+    hover, true_hover = needed_n / total_n, multirotor.true_hover_fraction(m)
+    ap = m.autopilot
+    report.figures.update(hover_thrust_fraction=hover, max_rotor_thrust_n=t_max,
+                          mpc_thr_hover=multirotor.believed_hover_thrust(m))
+    if hover > multirotor.MAX_HOVER_FRACTION:
+        report.errors.append(Finding("vehicle.max_rotor_thrust_n", f"hover of vehicle and load ({needed_n:.2f} N with "
+                                     f"the winds) takes {100 * hover:.0f} % of the rotors' {total_n:.2f} N; at most "
+                                     f"{100 * multirotor.MAX_HOVER_FRACTION:.0f} % leaves a margin to manoeuvre"))
+    elif true_hover >= ap.mpc_thr_max:
+        report.errors.append(Finding("autopilot.mpc_thr_max", f"hover takes {true_hover:.3f} of the total thrust, "
+                                     f"at or above MPC_THR_MAX = {ap.mpc_thr_max}"))
+    if ap.mpc_thr_min >= ap.mpc_thr_max:
+        report.errors.append(Finding("autopilot.mpc_thr_min", f"MPC_THR_MIN = {ap.mpc_thr_min} must be below "
+                                     f"MPC_THR_MAX = {ap.mpc_thr_max}"))
+    if m.vehicle.output == "thrust_body":
+        report.warnings.append(Finding("vehicle.output", "a quadrotor uses only the z component of thrust_body (as "
+                                       "PX4 on a multicopter): it stays level and cannot move sideways"))
+    for name in ("attitude_time_constant_s", "actuator_time_constant_s", "max_force_n"):
+        if getattr(m.plant, name) != getattr(mission_mod.PlantConfig(), name):
+            report.warnings.append(Finding(f"plant.{name}", "the fully actuated vehicle's option: on a quadrotor the "
+                                           "rotors and PX4's chain make the force (the attitude response is not "
+                                           "used; a lag or a limit would act on the rotors' force once more)"))
+    belief = multirotor.believed_hover_thrust(m)
+    if abs(belief - true_hover) > 0.01 * true_hover:
+        report.warnings.append(Finding("autopilot.mpc_thr_hover", f"PX4 believes hover at {belief:.3f}, the vehicle "
+                                       f"hovers at {true_hover:.3f}: the thrust of an acceleration setpoint is "
+                                       f"{belief / true_hover:.3f} times what it asks for"))
+
+
 def _winds(m: mission_mod.Mission, params: Params, w: Array, W: Array, report: Report) -> None:
     d, D = disturbances(params, w, W)
     sup_d, sup_D = float(np.linalg.norm(d, axis=-1).max()), float(np.linalg.norm(D, axis=-1).max())
@@ -109,6 +153,11 @@ def check(m: mission_mod.Mission, winds: tuple[Array, Array] | None = None) -> R
     ``winds``: the simulated winds (w, W) sampled over the flight, N, shapes (k, 3); default the mission's
     constant forces (:func:`constant_winds`).
     """
+    with np.errstate(all="ignore"):  # an overflow is reported as a figure that is not finite, not as a warning
+        return _check(m, winds)
+
+
+def _check(m: mission_mod.Mission, winds: tuple[Array, Array] | None) -> Report:
     report = Report()
     params = mission_mod.plant_params(m)
     try:
@@ -137,7 +186,28 @@ def check(m: mission_mod.Mission, winds: tuple[Array, Array] | None = None) -> R
         report.errors.append(Finding("trajectory.kind", "the trajectory fails (6a): m p'' + m g e3 - w vanishes"))
     _controller_constants(m, feas, report)
     _winds(m, params, w, W, report)
+    if m.vehicle.kind == "quadrotor":
+        _quadrotor(m, params, w, W, report)
     if not m.controller.estimators:
         report.warnings.append(Finding("controller.estimators", "the four estimators are off: the law cannot remove "
                                        "the winds (ablation)"))
+    _undefined_figures(report)
     return report
+
+
+# The section each figure depends on, named when the figure comes out undefined.
+FIGURE_SECTIONS = {"inf_gravity_m_s2": "trajectory", "inf_load_force_n": "trajectory", "margin_16c_m_s2": "trajectory",
+                   "epsilon_m_s2": "controller", "u_bar_m_s2": "controller", "beta_bound": "controller",
+                   "true_d_norm_m_s2": "wind", "true_D_norm_m_s2": "wind", "d_true": "wind", "D_true": "wind",
+                   "initial_constraint_error": "initial"}
+
+
+def _undefined_figures(report: Report) -> None:
+    """A figure that is NaN or infinite (numbers that overflow, or a trajectory that is not defined) makes every
+    comparison above vacuous: it is an error of its own, reported first."""
+    for name, value in report.figures.items():
+        values = value if isinstance(value, list) else [value]
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            report.errors.insert(0, Finding(FIGURE_SECTIONS.get(name, "mission"), f"{name} = {value} is not finite: "
+                                            "the mission's numbers overflow or leave the trajectory undefined"))
+            return

@@ -26,10 +26,16 @@ What it does, in MAVLink terms (the facts are in the design notes on MAVLink):
 * Offboard loss (PX4's COM_OF_LOSS_T = ``autopilot.offboard_loss_timeout_s``): in OFFBOARD with no valid
   setpoint for that long (boot clock), the ``autopilot.failsafe_action`` (hold or land) is taken.
 
-The vehicle's attitude follows its setpoint through a first-order response (slerp by 1 - exp(-dt/tau),
-tau = ``plant.attitude_time_constant_s``, 0 = at once); the world force is the body thrust rotated by the
-current attitude. For acceleration, force and hold/land commands the attitude setpoint is the one whose body
--z axis points along the force, at the held heading, as a multirotor's attitude loop does.
+The vehicle (``vehicle.kind``, :mod:`sim_bridge.vehicle`) flies each step on what the mode and the setpoint
+demand: the fully actuated one (the default) as an ideal force source whose attitude follows its setpoint
+through a first-order response (``plant.attitude_time_constant_s``); the quadrotor as a rigid body with four
+rotors behind PX4's multicopter chain (attitude and rate controllers, allocation, and for acceleration, hold
+and land the acceleration -> thrust -> attitude mapping), with the mission's PX4 parameters. Only a quadrotor
+takes rates-only SET_ATTITUDE_TARGET (attitude ignored: the body rates go to its rate loop); the fully
+actuated vehicle refuses them. On a quadrotor, thrust_body's z component alone is used, as PX4 does on a
+multicopter. Telemetry adds ATTITUDE (body rates also in ATTITUDE_QUATERNION and ODOMETRY) and, on a
+quadrotor, ACTUATOR_OUTPUT_STATUS with the true rotor thrusts in newtons (actuator[0..3], PX4's quadx motor
+order, ``active`` = 4), both at ``autopilot.telemetry_hz``.
 
 Clock and flight: the boot clock advances one step (1/telemetry_hz, rounded to a whole microsecond) per
 :meth:`Autopilot.tick`. The physics stays frozen at the mission's initial state until the vehicle is armed
@@ -59,12 +65,24 @@ from offboard.kernel.mavlink.codec import Codec
 from offboard.kernel.mission import Mission
 from offboard.kernel.model import GRAVITY_M_S2
 from sim_bridge.plant import Plant
+from sim_bridge.vehicle import AttitudeDemand, Demand, ForceDemand, RatesDemand, make_vehicle
+from sim_bridge.vehicle import euler_rad, slerp, tilt_attitude  # noqa: F401 - slerp, tilt_attitude: re-exported
 from sim_bridge.wind import WindModel
 
 HOLD_KP_1_S2 = 2.0      # hold controller: a = kp (P_ref - P) + kd (V_ref - V), on the vehicle
 HOLD_KD_1_S = 2.5
 LAND_SPEED_M_S = 0.5
 STREAM_MIN_HZ = 2.0      # OFFBOARD needs setpoints at least this often (PX4)
+# Setpoints beyond these are refused (with a STATUSTEXT), not flown: finite but absurd values would drive the
+# plant's state out of floating point (the ODE solver fails), and no vehicle flies them.
+MAX_SETPOINT_ACCEL_M_S2 = 200.0    # ~20 g: an acceleration (or force / accel_mass_kg) setpoint
+MAX_SETPOINT_SPEED_M_S = 100.0     # a velocity target
+MAX_TARGET_DISTANCE_M = 1000.0     # a position target, from where the vehicle is
+MAX_BODY_RATE_RAD_S = 100.0        # body rates (PX4's rate limits are ~4 rad/s)
+THRUST_SLACK = 1e-3                # normalised thrust is -1..1; rounding beyond it is clipped, more refused
+# Messages that command the vehicle: taken only from link.system_id and security.command_system_ids.
+CONTROL_MESSAGES = frozenset(("COMMAND_LONG", "COMMAND_INT", "SET_MODE", "SET_ATTITUDE_TARGET",
+                              "SET_POSITION_TARGET_LOCAL_NED"))
 HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488000   # PX4 SITL's default home
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255            # "1.15.0, official release"
 
@@ -76,7 +94,8 @@ VEHICLE_STREAMS: StreamRates = {
     MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "tel", MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "tel",
     MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
     MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0, MAV.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
-    MAV.MAVLINK_MSG_ID_HOME_POSITION: 0.0, MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0}
+    MAV.MAVLINK_MSG_ID_HOME_POSITION: 0.0, MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION: 0.0,
+    MAV.MAVLINK_MSG_ID_ATTITUDE: "tel", MAV.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: "tel"}  # the latter: rotors only
 LOAD_STREAMS: StreamRates = {MAV.MAVLINK_MSG_ID_ODOMETRY: "tel", MAV.MAVLINK_MSG_ID_WINCH_STATUS: "tel"}
 STATE_MESSAGES = {"vehicle": frozenset((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ODOMETRY,
                                         MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)),
@@ -87,47 +106,13 @@ ODOMETRY = MAV.MAVLink_odometry_message
 ODOMETRY_TAIL = (MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
 
 
-def _matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method, the stable branch)."""
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    quat = np.array(q)
-    return quat / np.linalg.norm(quat) * (1.0 if quat[0] >= 0 else -1.0)
-
-
-def tilt_attitude(force_ned_n: np.ndarray, yaw_ned_rad: float) -> np.ndarray:
-    """The attitude (FRD -> NED) whose body -z axis points along the force, at heading yaw (a multirotor's)."""
-    norm = float(np.linalg.norm(force_ned_n))
-    z_b = -force_ned_n / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
-    heading = np.array([math.cos(yaw_ned_rad), math.sin(yaw_ned_rad), 0.0])
-    y_b = np.cross(z_b, heading)
-    if np.linalg.norm(y_b) < 1e-9:  # thrust horizontal along the heading: any roll will do
-        y_b = np.array([-math.sin(yaw_ned_rad), math.cos(yaw_ned_rad), 0.0])
-    y_b /= np.linalg.norm(y_b)
-    return _matrix_to_quaternion(np.column_stack([np.cross(y_b, z_b), y_b, z_b]))
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, fraction: float) -> np.ndarray:
-    """The rotation fraction of the way from q0 to q1 along the shorter arc."""
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + fraction * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = math.acos(dot)
-    return (math.sin((1 - fraction) * theta) * q0 + math.sin(fraction * theta) * q1) / math.sin(theta)
+def _body_rates(msg: MAV.MAVLink_message) -> np.ndarray:
+    """SET_ATTITUDE_TARGET's body rates (FRD, rad/s), zero on the axes its type mask ignores."""
+    mask = msg.type_mask
+    ignored = (MAV.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE, MAV.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
+               MAV.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+    values = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+    return np.array([0.0 if mask & bit else float(value) for bit, value in zip(ignored, values)])
 
 
 @dataclass
@@ -139,6 +124,8 @@ class Command:
     force_ned_n: np.ndarray | None = None  # world force (acceleration and force setpoints)
     position_ned_m: np.ndarray | None = None   # position/velocity targets through the hold controller
     velocity_ned_m_s: np.ndarray | None = None
+    rates_frd_rad_s: np.ndarray | None = None  # rates-only attitude setpoint (a quadrotor's rate loop)
+    yaw_rate_rad_s: float = 0.0                # beside an attitude: PX4's yaw_sp_move_rate (a quadrotor)
 
 
 class Autopilot:
@@ -159,7 +146,7 @@ class Autopilot:
         self.plant, self.wind = plant, wind
         self.home_ned = frames.enu_to_ned(plant.vehicle_position_m)
         self.yaw_ned = frames.yaw_enu_to_ned(math.radians(mission.vehicle.yaw_deg))
-        self.q = setpoints.level_attitude(mission.vehicle.yaw_deg)
+        self.vehicle = make_vehicle(mission)
         self.rng = np.random.default_rng(mission.plant.noise_seed)
         self.armed = False
         self.mode = MODE_HOLD
@@ -175,14 +162,19 @@ class Autopilot:
         self._refusals: dict[str, int] = {}      # reason -> boot us of its last STATUSTEXT (rate limit)
         self._periods = {"vehicle": self._default_periods(VEHICLE_STREAMS),
                          "load": self._default_periods(LOAD_STREAMS)}
+        if self.vehicle.rotor_thrusts_n is None:  # no rotors, no rotor thrusts to report
+            del self._periods["vehicle"][MAV.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS]
         self._update_state_streams()
         self._out: list[bytes] = []
         self._builders = self._make_builders()
         self._steps_per_s = max(1, round(1e6 / self.step_us))
-        self._rotation: np.ndarray | None = None
-        self._max_thrust = np.array(mission.vehicle.max_thrust_n, dtype=float)
 
     # ---- clock -----------------------------------------------------------------------------------------------
+    @property
+    def q(self) -> np.ndarray:
+        """The vehicle's attitude, FRD -> NED quaternion (w, x, y, z)."""
+        return self.vehicle.q
+
     @property
     def boot_us(self) -> int:
         return self.k * self.step_us
@@ -248,9 +240,17 @@ class Autopilot:
                                                    msg.get_srcComponent()), load)
 
     # ---- incoming --------------------------------------------------------------------------------------------
+    untrusted_commands = 0  # commands and setpoints refused for their sender's system id
+
     def handle(self, msg: MAV.MAVLink_message) -> list[bytes]:
-        """Take one received message; return the frames it causes."""
+        """Take one received message; return the frames it causes. Commands and setpoints are obeyed only from
+        the system ids served (``link.system_id`` and ``security.command_system_ids``); others are counted."""
         kind = msg.get_type()
+        if kind in CONTROL_MESSAGES and msg.get_srcSystem() not in (self.mission.link.system_id,
+                                                                     *self.mission.security.command_system_ids):
+            self.untrusted_commands += 1
+            self._refuse("sender", f"refused: system {msg.get_srcSystem()} is not served")
+            return self.drain()
         handler = {"COMMAND_LONG": self._on_command, "COMMAND_INT": self._on_command,
                    "SET_ATTITUDE_TARGET": self._on_attitude_target,
                    "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
@@ -385,12 +385,13 @@ class Autopilot:
     def _on_attitude_target(self, msg: MAV.MAVLink_message) -> None:
         if not self._for_vehicle(msg.target_system, msg.target_component):
             return
-        if msg.type_mask & MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
+        rates_only = bool(msg.type_mask & MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+        if rates_only and not self.vehicle.takes_rates:
             self._refuse("rates", "attitude setpoint refused: attitude ignored")
             return
         q = [float(v) for v in msg.q]
         norm = math.sqrt(sum(v * v for v in q))
-        if not all(map(math.isfinite, q)) or norm < 0.5:
+        if not rates_only and (not all(map(math.isfinite, q)) or norm < 0.5):
             self._refuse("q", "attitude setpoint refused: bad quaternion")
             return
         if msg.type_mask & px4.THRUST_BODY_SET:
@@ -400,8 +401,23 @@ class Autopilot:
         if not all(map(math.isfinite, thrust_body)):
             self._refuse("thrust", "attitude setpoint refused: thrust not finite")
             return
-        self._accept(Command(q_wxyz=np.array(q) / norm, thrust_body=np.clip(thrust_body, -1.0, 1.0)),
-                     msg.time_boot_ms)
+        if max(map(abs, thrust_body)) > 1.0 + THRUST_SLACK:
+            self._refuse("thrust_range", "attitude setpoint refused: thrust beyond -1..1")
+            return
+        rates = _body_rates(msg)
+        if np.any(np.abs(rates[np.isfinite(rates)]) > MAX_BODY_RATE_RAD_S):
+            self._refuse("rates_range", f"setpoint refused: body rate above {MAX_BODY_RATE_RAD_S:g} rad/s")
+            return
+        if rates_only:  # a quadrotor's rate loop: the body rates and the thrust
+            if not np.all(np.isfinite(rates)):
+                self._refuse("rates_finite", "rates setpoint refused: rates not finite")
+                return
+            self._accept(Command(rates_frd_rad_s=rates, thrust_body=np.clip(thrust_body, -1.0, 1.0)),
+                         msg.time_boot_ms)
+            return
+        yaw_rate = float(rates[2]) if math.isfinite(rates[2]) else 0.0
+        self._accept(Command(q_wxyz=np.array(q) / norm, thrust_body=np.clip(thrust_body, -1.0, 1.0),
+                             yaw_rate_rad_s=yaw_rate), msg.time_boot_ms)
 
     def _on_position_target(self, msg: MAV.MAVLink_message) -> None:
         if not self._for_vehicle(msg.target_system, msg.target_component):
@@ -415,6 +431,10 @@ class Autopilot:
             if not self.mission.autopilot.accept_force_setpoints:
                 self._refuse("force", "FORCE setpoint not supported")
                 return
+            if not np.all(np.isfinite(accel)) or np.linalg.norm(accel) > (
+                    MAX_SETPOINT_ACCEL_M_S2 * self.mission.autopilot.accel_mass_kg):
+                self._refuse("force_range", "FORCE setpoint refused: not finite or beyond reach")
+                return
             self._accept(Command(force_ned_n=accel), msg.time_boot_ms)
             return
         use_accel = (mask & px4.ACCEL_IGNORE) == 0
@@ -426,6 +446,12 @@ class Autopilot:
         values += [v for v in (position, velocity) if v is not None]
         if not values or not all(np.all(np.isfinite(v)) for v in values):
             self._refuse("mask", f"setpoint refused: type mask {mask}")
+            return
+        here = frames.enu_to_ned(self.plant.vehicle_position_m)
+        if (use_accel and np.linalg.norm(accel) > MAX_SETPOINT_ACCEL_M_S2) \
+                or (velocity is not None and np.linalg.norm(velocity) > MAX_SETPOINT_SPEED_M_S) \
+                or (position is not None and np.linalg.norm(position - here) > MAX_TARGET_DISTANCE_M):
+            self._refuse("range", "setpoint refused: beyond the vehicle's reach")
             return
         if use_pos or use_vel:
             self._accept(Command(force_ned_n=setpoints.acceleration_ned_to_force(accel, self.mission.autopilot
@@ -440,9 +466,9 @@ class Autopilot:
         """Advance the clock one step (the physics too, once flying); return the frames due at the new time."""
         if self.flying:
             self._check_offboard_loss()
-            force_enu = self._force_enu()
+            demand = self._demand()
             w_load, w_vehicle = self.wind.forces(self.time_s)
-            self.plant.step(self.dt, force_enu, w_load, w_vehicle)
+            self.vehicle.step(self.dt, demand, self.plant, w_load, w_vehicle)
         elif self.mode == MODE_OFFBOARD:
             self._check_offboard_loss()
         self.k += 1
@@ -461,19 +487,15 @@ class Autopilot:
             self.failsafe = f"offboard setpoints lost for {silence_s:.2f} s"
             self.statustext(f"failsafe: setpoints lost, {action}", MAV.MAV_SEVERITY_CRITICAL)
 
-    def _force_enu(self) -> np.ndarray:
-        """The world force of the current mode and setpoint; also moves the attitude toward its setpoint."""
+    def _demand(self) -> Demand:
+        """What the current mode and setpoint ask of the vehicle (the hold controller reads the state now)."""
         cmd = self.command
-        if self.mode == MODE_OFFBOARD and cmd.thrust_body is not None and cmd.q_wxyz is not None:
-            q_sp, thrust_body = cmd.q_wxyz, cmd.thrust_body
-        else:
-            force_ned = self._world_force_ned()
-            q_sp = tilt_attitude(force_ned, self.yaw_ned)
-            thrust_body = np.array([0.0, 0.0, -np.linalg.norm(force_ned) / self.mission.vehicle.max_thrust_n[2]])
-        tau = self.mission.plant.attitude_time_constant_s
-        self.q = q_sp.copy() if tau <= 0 else slerp(self.q, q_sp, 1.0 - math.exp(-self.dt / tau))
-        self._rotation = frames.quaternion_to_matrix(self.q)  # also rotates the odometry's velocity
-        return frames.ned_to_enu(setpoints.thrust_body_to_force_ned(self.q, thrust_body, self._max_thrust))
+        if self.mode == MODE_OFFBOARD and cmd.thrust_body is not None:
+            if cmd.q_wxyz is not None:
+                return AttitudeDemand(cmd.q_wxyz, cmd.thrust_body, cmd.yaw_rate_rad_s)
+            if cmd.rates_frd_rad_s is not None:
+                return RatesDemand(cmd.rates_frd_rad_s, cmd.thrust_body)
+        return ForceDemand(self._world_force_ned())
 
     def _world_force_ned(self) -> np.ndarray:
         cmd = self.command
@@ -540,6 +562,8 @@ class Autopilot:
                          MAV.MAVLINK_MSG_ID_HEARTBEAT: lambda: self.load_codec.frame(self._load_heartbeat())},
                 "vehicle": {MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
                             MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude,
+                            MAV.MAVLINK_MSG_ID_ATTITUDE: self._attitude_euler,
+                            MAV.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self._rotor_thrusts,
                             MAV.MAVLINK_MSG_ID_ODOMETRY: self._vehicle_odometry,
                             MAV.MAVLINK_MSG_ID_SYS_STATUS: vehicle(self._sys_status),
                             MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: vehicle(self._extended_sys_state),
@@ -581,16 +605,28 @@ class Autopilot:
 
     def _attitude(self) -> bytes:
         return self.vehicle_codec.fast_frame(MAV.MAVLink_attitude_quaternion_message, self.boot_ms,
-                                             *self.q.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                                             *self.q.tolist(), *self.vehicle.rates_frd_rad_s.tolist(), 0.0, 0.0,
+                                             0.0, 0.0)
+
+    def _attitude_euler(self) -> bytes:
+        """ATTITUDE: roll, pitch, yaw (z-y-x, NED) and the body rates (FRD), rad and rad/s."""
+        return self.vehicle_codec.fast_frame(MAV.MAVLink_attitude_message, self.boot_ms, *euler_rad(self.q),
+                                             *self.vehicle.rates_frd_rad_s.tolist())
+
+    def _rotor_thrusts(self) -> bytes:
+        """ACTUATOR_OUTPUT_STATUS carrying the true rotor thrusts, N (actuator[0..3], PX4 quadx motor order)."""
+        thrusts = self.vehicle.rotor_thrusts_n
+        values = [] if thrusts is None else thrusts.tolist()
+        return self.vehicle_codec.fast_frame(MAV.MAVLink_actuator_output_status_message, self.boot_us, len(values),
+                                             *values, *[0.0] * (32 - len(values)))
 
     def _vehicle_odometry(self) -> bytes:
         """ODOMETRY of the vehicle: LOCAL_NED pose, velocity in BODY_FRD (the child frame)."""
         P, V, _, _ = self.measured()
-        if self._rotation is None:
-            self._rotation = frames.quaternion_to_matrix(self.q)
-        v_body = self._rotation.T @ V
+        v_body = self.vehicle.rotation.T @ V
         return self.vehicle_codec.fast_frame(ODOMETRY, self.boot_us, *P.tolist(), *self.q.tolist(),
-                                             *v_body.tolist(), 0.0, 0.0, 0.0, *NAN21, *NAN21, *ODOMETRY_TAIL)
+                                             *v_body.tolist(), *self.vehicle.rates_frd_rad_s.tolist(), *NAN21,
+                                             *NAN21, *ODOMETRY_TAIL)
 
     def _load_odometry(self) -> bytes:
         """The load as a point mass: identity attitude, so its body-frame velocity is its NED velocity."""

@@ -1,9 +1,16 @@
 """The bridge's UDP endpoint and its clocks: real time, or lockstep with the offboard app.
 
-Addressing (as PX4's SITL): ``--listen udpin:HOST:PORT`` binds and waits for the peer's first packet (the
-peer's address is then the source of its latest packet); ``--connect udpout:HOST:PORT`` sends first, from a
-free local port, to a peer that listens (MAVSDK ``udpin://``, MAVProxy ``--master=udpin:``, the app on 14540).
-Loopback by default. Once bound, one JSON line goes to stdout for a parent process:
+Addressing (as PX4's SITL): ``--listen udpin:HOST:PORT`` binds and waits for the peer's first packet, and is
+then locked to the address of the first datagram that held a valid message (signed, with signing on):
+datagrams from any other address are dropped and counted (``strangers``), and everything, the answers to
+commands included, goes to that peer only. ``--connect udpout:HOST:PORT`` sends first, from a free local port,
+to a peer that listens (MAVSDK ``udpin://``, MAVProxy ``--master=udpin:``, the app on 14540); its socket is
+connected, so the system drops datagrams from other addresses. Loopback by default.
+
+Security (``[security]``): with ``security.signing_key_file`` every frame sent is MAVLink 2 signed, and frames
+received without a valid signature (unsigned, another key, replayed) are dropped and counted
+(``unauthenticated``); commands and setpoints are obeyed only from ``link.system_id`` and
+``security.command_system_ids`` (``untrusted_commands``). Once bound, one JSON line goes to stdout for a parent process:
 ``{"sitl": "ready", "local": "127.0.0.1:PORT", "remote": "HOST:PORT" | null, "lockstep": bool, ...}``,
 and when the bridge ends a ``{"sitl": "done", ...}`` line with the run's figures.
 
@@ -18,7 +25,12 @@ Clocks. One step is 1/``autopilot.telemetry_hz`` (rounded to a whole microsecond
   setpoint with an older stamp is applied but does not release the step. Only steps whose telemetry is a
   whole state sample (a vehicle state message and the load's ODOMETRY; with one body's stream switched off,
   the other's) wait: if the peer lowers the rates (SET_MESSAGE_INTERVAL), the steps between its samples run
-  without waiting, still as fast as possible. With no such setpoint for
+  without waiting, still as fast as possible. A datagram lost either way must not stall the flight: while no
+  answering setpoint has come, the step's telemetry is sent again every ``RESEND_PERIODS`` steps' worth of
+  wall time (at least ``RESEND_MIN_S``; re-signed, so a signing receiver does not take it for a replay),
+  which the app answers with the setpoint it sent for that stamp; and the acknowledgement that started the
+  flight leads the telemetry of its first ``START_ACK_REPEATS`` steps again, so that a peer whose
+  acknowledgement was lost still starts on the sample of t = 0. With no such setpoint for
   ``autopilot.lockstep_timeout_s`` of wall time the bridge runs on by itself in real time (so a dead peer
   meets the offboard-loss failsafe), and goes back to lockstep at the next valid setpoint. Before the flight
   starts (physics frozen at the initial state) and after it leaves OFFBOARD (hold, land) the clock is real
@@ -45,6 +57,7 @@ import numpy as np
 from offboard.kernel.errors import BadInput
 from offboard.kernel.mavlink.codec import Codec, LinkError, parse_datagram
 from offboard.kernel.mavlink.endpoint import Endpoint
+from offboard.kernel.mavlink.signing import key_of
 from offboard.kernel.mission import Faults, Mission
 from sim_bridge import scenario
 
@@ -52,6 +65,17 @@ MAX_DATAGRAM = 1400
 REORDER_HOLD_S = 0.05
 PARENT_CHECK_S = 1.0
 STALL_RESET_S = 0.25
+RESEND_PERIODS = 2       # lockstep: telemetry sent again after this many steps' worth of wall time unanswered
+RESEND_MIN_S = 0.005
+# The COMMAND_ACK that started the flight leads the telemetry of the flight's first steps again, so that a peer
+# whose acknowledgement was lost still starts its law on the sample of t = 0 (duplicate acks are harmless).
+START_ACK_REPEATS = 25
+COMMAND_ACK_ID = 77      # MAVLINK_MSG_ID_COMMAND_ACK
+
+
+def _msg_id(frame: bytes) -> int:
+    """The message id of a MAVLink 2 frame (-1 for anything else)."""
+    return frame[7] | frame[8] << 8 | frame[9] << 16 if len(frame) >= 10 and frame[0] == 0xFD else -1
 
 Ready = Callable[[str, int], None]
 
@@ -108,10 +132,17 @@ class FaultInjector:
 
 @dataclass
 class BridgeStats:
+    """Counters: messages received, datagrams sent, frames dropped as unparsable, lockstep waits that ran out,
+    telemetry re-sent in lockstep, datagrams from addresses other than the peer's, frames without a valid
+    signature (with signing on)."""
+
     rx: int = 0
     tx_datagrams: int = 0
     drops: int = 0
     lockstep_timeouts: int = 0
+    resends: int = 0
+    strangers: int = 0
+    unauthenticated: int = 0
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -143,6 +174,15 @@ class Bridge:
         self.lockstep = lockstep
         self.autopilot = scenario.autopilot(mission)
         self.parser = Codec(255, 0)
+        self._key = key_of(mission)
+        ap = self.autopilot
+        self._signers = {(c.srcSystem, c.srcComponent): c for c in (ap.vehicle_codec, ap.load_codec)}
+        if self._key is not None:
+            for codec in (self.parser, *self._signers.values()):
+                codec.enable_signing(self._key)
+        self._last_step: list[bytes] = []
+        self._start_ack: list[bytes] = []
+        self._start_ack_left = 0
         self.stats = BridgeStats()
         self.peer: tuple[str, int] | None = None if listen is not None else (self.endpoint.host, self.endpoint.port)
         self.local: tuple[str, int] | None = None
@@ -190,28 +230,55 @@ class Bridge:
 
     def received(self, data: bytes, addr: tuple[str, int]) -> None:
         if self.endpoint.kind == "udpin":
-            self.peer = addr
+            if self.peer is None:
+                if not self._valid(data):
+                    self.stats.drops += 1
+                    return
+                self.peer = addr  # locked: the first address that sent a valid message
+            elif addr != self.peer:
+                self.stats.strangers += 1
+                return
         self._incoming(data)
+
+    def _valid(self, data: bytes) -> bool:
+        """Whether a datagram holds a message this bridge would take (signed, with signing on); before the lock."""
+        probe = Codec(255, 0)
+        if self._key is not None:
+            probe.enable_signing(self._key)
+        parsed = parse_datagram(probe, data)
+        self.stats.unauthenticated += parsed.unauthenticated
+        return bool(parsed.messages)
 
     def _parse(self, data: bytes) -> None:
         parsed = parse_datagram(self.parser, data)
         self.stats.drops += parsed.drops
+        self.stats.unauthenticated += parsed.unauthenticated
         autopilot = self.autopilot
         for msg in parsed.messages:
             self.stats.rx += 1
-            accepted = autopilot.accepted_setpoints
+            accepted, waiting = autopilot.accepted_setpoints, autopilot.t0_k is None
             frames = autopilot.handle(msg)
             if frames:
                 self.send(frames)
             if autopilot.accepted_setpoints != accepted:
                 self._free_running = False
+            if waiting and autopilot.t0_k is not None:  # this command started the flight: t = 0 is next
+                self._start_ack = [f for f in frames if _msg_id(f) == COMMAND_ACK_ID]
+                self._start_ack_left = START_ACK_REPEATS
         if self._answer is not None and not self._answer.done() and not autopilot.awaiting_setpoint():
             self._answer.set_result(True)
 
     # ---- clock -----------------------------------------------------------------------------------------------
     def step(self) -> None:
-        """One step of the autopilot and plant, its frames sent."""
-        self.send(self.autopilot.tick())
+        """One step of the autopilot and plant, its frames sent (the first steps of the flight led by the
+        acknowledgement that started it, again: see START_ACK_REPEATS)."""
+        lead: list[bytes] = []
+        if self._start_ack_left > 0:  # signed before the step's telemetry: a stream's timestamps only increase
+            self._start_ack_left -= 1
+            lead = [self._resign(f) for f in self._start_ack]
+        frames = lead + self.autopilot.tick()
+        self._last_step = frames
+        self.send(frames)
         if self.autopilot.flying:
             self.min_tension_n = min(self.min_tension_n, self.autopilot.plant.tension_n)
 
@@ -219,17 +286,37 @@ class Bridge:
         loop = asyncio.get_running_loop()
         answer: asyncio.Future[bool] = loop.create_future()
         self._answer = answer
+        deadline = loop.time() + self.mission.autopilot.lockstep_timeout_s
+        every = max(RESEND_PERIODS * self.autopilot.dt, RESEND_MIN_S)
+        timers: list[asyncio.TimerHandle] = []
 
-        def time_out() -> None:
-            if not answer.done():
+        def wake() -> None:  # nothing has answered this step's telemetry yet
+            if answer.done():
+                return
+            remaining = deadline - loop.time()
+            if remaining <= 1e-3:
                 answer.set_result(False)
+                return
+            self.resend()
+            timers.append(loop.call_later(min(every, remaining), wake))
 
-        timer = loop.call_later(self.mission.autopilot.lockstep_timeout_s, time_out)
+        timers.append(loop.call_later(min(every, self.mission.autopilot.lockstep_timeout_s), wake))
         try:
             return await answer
         finally:
-            timer.cancel()
+            timers[-1].cancel()
             self._answer = None
+
+    def resend(self) -> None:
+        """The latest step's frames again."""
+        self.stats.resends += 1
+        self.send([self._resign(f) for f in self._last_step])
+
+    def _resign(self, frame: bytes) -> bytes:
+        """A frame to send again, re-signed with signing on (a receiver takes a signed frame seen twice for a
+        replay), by the codec of its sender, whose signing timestamps it continues."""
+        signer = self._signers.get((frame[5], frame[6])) if self._key is not None and len(frame) > 6 else None
+        return frame if signer is None else signer.resign(frame)
 
     async def run(self, duration_s: float | None = None) -> None:
         """Step until stop() or until the flight has lasted duration_s (simulated seconds from t = 0)."""
@@ -272,7 +359,9 @@ class Bridge:
         return {"sitl": "done", "flight_time_s": round(ap.time_s, 9), "steps": ap.k, "armed": ap.armed,
                 "mode": ap.mode_name, "failsafe": ap.failsafe, "rx": self.stats.rx,
                 "tx_datagrams": self.stats.tx_datagrams, "drops": self.stats.drops,
-                "lockstep_timeouts": self.stats.lockstep_timeouts,
+                "lockstep_timeouts": self.stats.lockstep_timeouts, "resends": self.stats.resends,
+                "strangers": self.stats.strangers, "unauthenticated": self.stats.unauthenticated,
+                "untrusted_commands": ap.untrusted_commands, "signed": self._key is not None,
                 "min_tension_n": None if self.min_tension_n == float("inf") else self.min_tension_n,
                 "slack_s": ap.plant.slack_time_s}
 

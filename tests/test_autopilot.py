@@ -531,7 +531,8 @@ def test_lockstep_waits_only_for_whole_samples_at_the_rates_the_peer_asked_for()
         flight = peer.messages[start:]
         lpn = [m.time_boot_ms for m in flight if m.get_type() == "LOCAL_POSITION_NED"]
         odo = [m.time_usec // 1000 for m in flight if m.get_type() == "ODOMETRY" and m.get_srcComponent() == 1]
-        assert set(np.diff(lpn)) == {20} and set(np.diff(odo)) == {4}
+        # (a sample not answered within a few periods is sent again: its stamp repeats)
+        assert set(np.diff(sorted(set(lpn)))) == {20} and set(np.diff(sorted(set(odo)))) == {4}
         process = ready["process"]
         process.terminate()  # while the peer still answers: the summary counts the flight's timeouts only
         await asyncio.get_running_loop().run_in_executor(None, process.wait)

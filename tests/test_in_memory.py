@@ -69,9 +69,10 @@ class MemoryBridge:
                 await asyncio.sleep(0)
 
 
-async def fly_in_memory(m: mission_mod.Mission, log_path: Path,
-                        during: object = None) -> tuple[app.FlightResult, MemoryBridge]:
-    bridge = MemoryBridge(m)
+async def fly_in_memory(m: mission_mod.Mission, log_path: Path, during: object = None,
+                        bridge: MemoryBridge | None = None) -> tuple[app.FlightResult, MemoryBridge]:
+    """Fly m in memory; ``during(bridge)`` runs alongside; ``bridge``: a MemoryBridge (subclass) of m to fly."""
+    bridge = bridge or MemoryBridge(m)
     lk = link.Link.over(bridge, m.link.system_id, m.link.component_id)
     bridge.link = lk
     clock = asyncio.create_task(bridge.run())
@@ -124,6 +125,8 @@ def test_the_autopilot_leaving_offboard_is_a_failsafe(tmp_path):
             1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *px4.MODE_HOLD,
             0, 0, 0, 0)))
 
-    m = mission_mod.load(None, ["sim.duration_s=5.0"])
+    # The app learns of the mode at the next HEARTBEAT (1 Hz); until then the law's force grows against the hold
+    # controller, and with the default thrust the setpoint guard would refuse it first (also exit 3).
+    m = mission_mod.load(None, ["sim.duration_s=5.0", "vehicle.max_thrust_n=[200, 200, 200]"])
     result, _ = asyncio.run(fly_in_memory(m, tmp_path / "f.mcap", take_over))
     assert result.exit_code == 3 and "left OFFBOARD" in str(result.failsafe)

@@ -5,7 +5,11 @@ A period at flight time t with the paired state z = (p, P, v, V) (see :func:`off
    direction n), or where an estimate has left its ball (the projection's domain, Definition 2);
 2. the jet of p_* at t (derivatives 0..4, (6b));
 3. u = u_cl(t, z, xi) of (82), held over the period (zero-order hold);
-4. xi integrated over the period dt (one Euler step and the radial clip, :meth:`Controller.step`).
+4. xi integrated over the period dt (one Euler step and the radial clip, :meth:`Controller.step`);
+5. with an inner loop (:class:`offboard.control.compensation.InnerLoop`, step 7 of docs/inner_loop.md): u's rate
+   along the closed loop (for the ``attitude`` output's body-rate feed-forward) and, with compensation, the force
+   to command through the inner loop's inverse; without one the force is commanded as it is.
+The result's :class:`offboard.kernel.mavlink.setpoints.Demand` is what the output mode puts on the wire.
 """
 
 from __future__ import annotations
@@ -15,8 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from offboard.control.compensation import InnerLoop
 from offboard.control.controller import Controller, Gains
 from offboard.kernel.errors import EXIT_FAILSAFE, SlungloadError
+from offboard.kernel.mavlink.setpoints import Demand
 from offboard.kernel.trajectory import Trajectory
 
 Array = NDArray[np.float64]
@@ -54,28 +60,41 @@ def domain_reason(gains: Gains, z: Array, xi: Array) -> str | None:
 @dataclass(frozen=True)
 class Period:
     """What one period computed: flight time t (s), the state z and the estimates xi it started from, the jet of
-    p_* at t (5 x 3), and the force u held over it (N, ENU)."""
+    p_* at t (5 x 3), the force u held over it (N, ENU), the demand for the output mode (u, its rate, the force
+    to command) and the estimate of the force the vehicle delivers at t (u itself without an inner loop)."""
 
     t: float
     z: Array
     xi: Array
     jet: Array
     u: Array
+    demand: Demand
+    delivered: Array
 
 
 class ControlPeriod:
     """The sampled law with its estimator state: ``period = control(t, z, dt)``; ``control.xi`` is then the
-    estimate at t + dt. Raises :class:`OutOfDomain` (and leaves xi as it was) outside the law's domain."""
+    estimate at t + dt. Raises :class:`OutOfDomain` (and leaves xi as it was) outside the law's domain.
+    ``inner_loop``: step 7 (:meth:`InnerLoop.from_mission`), None for a force commanded as it is."""
 
-    def __init__(self, controller: Controller, trajectory: Trajectory, xi0: Array | None = None) -> None:
-        self.controller, self.trajectory = controller, trajectory
+    def __init__(self, controller: Controller, trajectory: Trajectory, xi0: Array | None = None,
+                 inner_loop: InnerLoop | None = None) -> None:
+        self.controller, self.trajectory, self.inner_loop = controller, trajectory, inner_loop
         self.xi = np.zeros(12) if xi0 is None or not controller.gains.estimators else np.asarray(xi0, dtype=float)
 
-    def __call__(self, t: float, z: Array, dt: float) -> Period:
+    def __call__(self, t: float, z: Array, dt: float, attitude: Array | None = None) -> Period:
+        """One period at flight time t (s) from the state z, integrating xi over dt (s); ``attitude``: the vehicle's
+        measured attitude (FRD -> NED quaternion), for step 7's estimate of the delivered force (None: believed)."""
         xi = self.xi
         reason = domain_reason(self.controller.gains, z, xi)
         if reason is not None:
             raise OutOfDomain(reason, t)
-        jet = self.trajectory.jet(t, 4)
+        if self.inner_loop is None:
+            jet = self.trajectory.jet(t, 4)
+            u, self.xi = self.controller.step(z, xi, jet, dt)
+            return Period(t, z, xi, jet, u, Demand.held(u), u)
+        rows = self.trajectory.jet(t, self.inner_loop.jet_order)
+        jet = rows[:5]
         u, self.xi = self.controller.step(z, xi, jet, dt)
-        return Period(t, z, xi, jet, u)
+        demand, delivered = self.inner_loop(t, z, xi, rows, u, dt, attitude)
+        return Period(t, z, xi, jet, u, demand, delivered)

@@ -16,6 +16,10 @@ until the next sample (zero-order hold: nothing is sent in between) and xi integ
 (at t = 0 the nominal period 1/link.rate_hz). Each setpoint carries the stamp of the telemetry it answers
 (time_boot_ms), which is what lets a lockstep bridge advance.
 
+A sample that comes again (a lockstep bridge re-sends its telemetry when the answer was lost) is answered again
+with the setpoint sent for it; the law does not run twice. Only the autopilot (``link.target_*``) and the load
+(``link.load_*``) are listened to: messages from any other system or component are counted and ignored.
+
 Before t = 0 every sample is answered with the equilibrium input (7b). The OFFBOARD acknowledgement is taken
 as it arrives, in order with the telemetry (not when the coroutine that sent the command resumes): the bridge
 sends it before the telemetry of t = 0, so the sample of t = 0 is always the law's and two lockstep flights of
@@ -23,9 +27,19 @@ a mission are identical.
 
 Failsafes (exit 3, the law stopped, HOLD commanded, the log and metrics written):
 - no fresh vehicle or load state for ``link.telemetry_timeout_s`` of wall time (in lockstep, where the wall
-  clock is not the flight's, for max(telemetry_timeout_s, autopilot.lockstep_timeout_s));
+  clock is not the flight's, for max(telemetry_timeout_s, 3 autopilot.lockstep_timeout_s): well above the
+  bridge's run-on, see :func:`offboard.fly.sitl.lockstep_stale_s`);
 - the state or an estimate outside the controller's domain;
-- the autopilot leaving OFFBOARD, or disarming, by itself.
+- the autopilot leaving OFFBOARD, or disarming, by itself;
+- a setpoint the guard refuses (not finite, beyond the vehicle's limits): it is never sent;
+- implausible telemetry (a quaternion that is no rotation, a jump beyond what the vehicle can do in one sample,
+  a stamp far ahead or repeated with other content, |P - p| off the cable length); a state older than the latest
+  of its body is dropped instead;
+- leaving the envelope in flight: the load's error, the vehicle's speed, the time slack
+(all three: :mod:`offboard.fly.guard`). Before arming, a failsafe ends the flight there (exit 3, nothing armed).
+Host faults: a log or tlog that cannot be written (a full disk) stops, the flight goes on (before arming: no
+flight, exit 1); the reasons are on the terminal, in :attr:`FlightResult.host_faults` and, while it writes, in
+the log. Ctrl-C and SIGTERM (see ``offboard.cli.run_flight``) send HOLD and log "interrupted".
 A telemetry gap (the ``telemetry_gaps`` metric) is two consecutive state samples of the flight (t >= 0) whose
 stamps lie more than ``link.telemetry_timeout_s`` apart: a hole in the autopilot's own record of the flight,
 which the log shows and `review` recomputes; staleness on the wall clock is the failsafe above.
@@ -47,15 +61,16 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard import console
+from offboard.control.compensation import InnerLoop
 from offboard.control.controller import Controller
 from offboard.control.flatness import equilibrium
 from offboard.control.period import ControlPeriod, OutOfDomain
-from offboard.fly import link
+from offboard.fly import guard, link
 from offboard.kernel import frames
 from offboard.kernel import mission as mission_mod
 from offboard.kernel.errors import EXIT_ERROR, EXIT_FAILSAFE, SlungloadError
-from offboard.kernel.mavlink import px4, telemetry
-from offboard.kernel.mavlink.setpoints import OutputMode, Sent, output_mode
+from offboard.kernel.mavlink import px4, signing, telemetry
+from offboard.kernel.mavlink.setpoints import Demand, OutputMode, Sent, as_demand, output_mode
 from offboard.kernel.model import Params, disturbances, tension
 from offboard.kernel.trajectory import from_mission as trajectory_from_mission
 from offboard.kernel.trajectory import path_points
@@ -112,6 +127,7 @@ class FlightResult:
     failsafe: str | None
     exit_code: int
     log_path: Path
+    host_faults: tuple[str, ...] = ()   # log files that stopped in flight (a full disk), and why
 
 
 @dataclass
@@ -128,9 +144,11 @@ class _Telemetry:
     vehicle: _Sample | None = None
     load: _Sample | None = None
     tension_n: float | None = None
+    tension_stamp_ms: int | None = None
     armed: bool = False
     mode: tuple[int, int] | None = None
     last_fresh_wall_s: float = field(default_factory=time.monotonic)
+    attitude: np.ndarray | None = None   # the vehicle's latest attitude (FRD -> NED), for step 7 (inner loop)
 
 
 class Flight:
@@ -147,7 +165,8 @@ class Flight:
         self.hand_back, self.truth = hand_back, truth
         self.traj = trajectory_from_mission(m.trajectory)
         self.ctrl = Controller.from_mission(m)
-        self.control = ControlPeriod(self.ctrl, self.traj)
+        self.control = ControlPeriod(self.ctrl, self.traj,
+                                     inner_loop=InnerLoop.from_mission(m, self.ctrl.gains, self.ctrl.compiled))
         self.output: OutputMode = output_mode(m)
         self.belief: Params = mission_mod.belief_params(m)
         self.decoder = telemetry.Decoder(m.link.target_system, m.link.target_component, m.link.load_system,
@@ -168,21 +187,45 @@ class Flight:
         self._last_loop_wall: float | None = None
         self._tension_warned = False
         self.stale_after_s = m.link.telemetry_timeout_s if stale_after_s is None else stale_after_s
+        self.guard = guard.SetpointGuard(m, self.output)
+        self.plausible = guard.TelemetryCheck(m.link, m.load.cable_length_m, self.stale_after_s)
+        self.envelope = guard.Envelope(m.link)
+        self.host_faults: list[str] = []         # the log or the tlog stopped (a full disk): the flight goes on
+        self.sources = {(m.link.target_system, m.link.target_component), (m.link.load_system, m.link.load_component)}
+        self.foreign = 0                         # messages from other systems or components: ignored
+        self.last_setpoint: mavlink.MAVLink_message | None = None
+        self.repeats = 0                         # setpoints sent again for a sample the autopilot sent again
 
     # ---- telemetry --------------------------------------------------------------------------------------------
     def on_message(self, msg: mavlink.MAVLink_message) -> None:
-        """Every message of either link: state, cable, heartbeat and status events."""
+        """Every message of either link: state, cable, heartbeat and status events, from the autopilot and the load
+        only (``link.target_*``, ``link.load_*``); anything else is counted and ignored."""
+        if (msg.get_srcSystem(), msg.get_srcComponent()) not in self.sources:
+            self.foreign += 1
+            return
         event = self.decoder.decode(msg)
         now = time.monotonic()
-        if isinstance(event, telemetry.Odometry):
+        if isinstance(event, telemetry.Implausible):
+            self.abort(f"implausible telemetry: {event.reason}")
+        elif isinstance(event, telemetry.Odometry):
+            verdict = self.plausible.admit(event.body, event.time_boot_ms, event.state)
+            if verdict is guard.Verdict.OLD:
+                return  # reordered on the way: the newer state is already in
+            if isinstance(verdict, str):
+                self.abort(f"implausible telemetry: {verdict}")
+                return
+            if event.body == "load" and event.time_boot_ms == self.last_stamp_ms and self.load_link is None:
+                self._answer_again()
             sample = _Sample(event.state, event.time_boot_ms, now)
             if event.body == "vehicle":
                 self.tm.vehicle = sample
+                if event.q_wxyz is not None:
+                    self.tm.attitude = event.q_wxyz
             else:
                 self.tm.load = sample
             self._on_state(now)
         elif isinstance(event, telemetry.Cable):
-            self.tm.tension_n = event.tension_n
+            self.tm.tension_n, self.tm.tension_stamp_ms = event.tension_n, round(event.time_s * 1e3)
         elif isinstance(event, telemetry.Heartbeat) and (event.system, event.component) == (
                 self.m.link.target_system, self.m.link.target_component):
             self._on_heartbeat(event)
@@ -245,15 +288,22 @@ class Flight:
         assert self.t0_ms is not None, "the law runs from t = 0 on (see _answer)"
         t = (v.stamp_ms - self.t0_ms) * 1e-3
         z = frames.slung_state(ld.state, v.state)
+        if cable := self.plausible.cable(v.state, ld.state):
+            self.abort(f"implausible telemetry: t = {t:.3f} s: {cable}")
+            return
         try:
-            period = self.control(t, z, self.dt_s)
+            period = self.control(t, z, self.dt_s, attitude=self.tm.attitude)
         except OutOfDomain as exc:
             self.abort(str(exc))
             return
-        sent = self._send_force(period.u, v.stamp_ms)
+        predicted = self._predicted_tension(z, period.delivered, period.xi)  # (5) with the force delivered
+        measured = self._measured_tension(ld.stamp_ms)  # WINCH_STATUS comes from the load, on the load's clock
+        error = float(np.linalg.norm(z[0:3] - period.jet[0]))
+        left = self.envelope.left(self.dt_s, error, float(np.linalg.norm(z[9:12])),
+                                  predicted if measured is None else measured, measured is not None)
+        sent = None if left else self._send_force(period.demand, v.stamp_ms)  # None: not sent (the flight holds)
         loop_period = None if self._last_loop_wall is None else now - self._last_loop_wall
         self._last_loop_wall = now
-        predicted = self._predicted_tension(z, period.u, period.xi)
         truth = self.truth
         true_tension = self.tm.tension_n if truth is not None else None
         d_true: np.ndarray | None = None
@@ -264,36 +314,64 @@ class Flight:
             d_true, D_true = truth.d, truth.D
             v6 = self.ctrl.lyapunov(z, period.xi, period.jet, truth.d, truth.D)
         self.log.record(LogSample(
-            t=t, z=z, p_star=period.jet, u_enu=period.u, xi=period.xi, setpoint_ned=sent.setpoint_ned,
-            thrust_body_frd=sent.thrust_body_frd, d_true=d_true, D_true=D_true, tension_true=true_tension,
+            t=t, z=z, p_star=period.jet, u_enu=period.u, xi=period.xi,
+            setpoint_ned=None if sent is None else sent.setpoint_ned,
+            thrust_body_frd=None if sent is None else sent.thrust_body_frd, d_true=d_true, D_true=D_true,
+            tension_true=true_tension,
             slack_true=None if true_tension is None else true_tension <= 0, tension_predicted=predicted, v6=v6,
             link=LinkHealth(rx=self.link.stats.rx, tx=self.link.stats.tx, setpoints_sent=self.setpoints_sent,
                             telemetry_gaps=self.gaps, drops=self.link.stats.drops,
                             telemetry_age_s=now - v.wall_s, loop_period_s=loop_period, failsafe=None)))
-        error = float(np.linalg.norm(z[0:3] - period.jet[0]))
+        if left:
+            self.abort(f"out of the envelope: t = {t:.3f} s: {left}")
+        if sent is None:
+            return
         self.progress.update(t, error, tension=predicted if true_tension is None else true_tension,
                              rx=float(self.link.stats.rx))
         if t >= self.m.sim.duration_s - 1e-9:
             self.finish()
+
+    def _measured_tension(self, stamp_ms: int) -> float | None:
+        """The cable tension of WINCH_STATUS if one came within the staleness limit of stamp_ms, else None."""
+        tm = self.tm
+        if tm.tension_n is None or tm.tension_stamp_ms is None:
+            return None
+        return tm.tension_n if abs(stamp_ms - tm.tension_stamp_ms) <= 1e3 * self.stale_after_s else None
 
     def _predicted_tension(self, z: np.ndarray, u: np.ndarray, xi: np.ndarray) -> float:
         """(5) with the controller's belief and the winds its estimates d_T, D_T stand for (inverting (11))."""
         M, m = self.belief.M, self.belief.m
         w_hat = m * xi[0:3]
         W_hat = M * ((M + m) / M * xi[3:6] + xi[0:3])
-        predicted = float(tension(self.belief, z, u, w_hat, W_hat))
+        with np.errstate(all="ignore"):  # a force that is not finite makes it NaN: the guard refuses that force
+            predicted = float(tension(self.belief, z, u, w_hat, W_hat))
         if predicted < self.m.link.tension_warn_n and not self._tension_warned:
             self._tension_warned = True
             self.log.event(self.now_t(), "warning", f"predicted cable tension {predicted:.3f} N below "
                                                      f"link.tension_warn_n = {self.m.link.tension_warn_n} N")
         return predicted
 
-    def _send_force(self, u: np.ndarray, stamp_ms: int) -> Sent:
-        """Send the force in the mission's output mode; returns what went on the wire."""
-        msg, sent = self.output.setpoint(u, stamp_ms, (self.m.link.target_system, self.m.link.target_component))
+    def _send_force(self, u: np.ndarray | Demand, stamp_ms: int) -> Sent | None:
+        """Send the force in the mission's output mode; returns what went on the wire. A setpoint the guard refuses
+        (not finite, beyond the vehicle's limits: :class:`offboard.fly.guard.SetpointGuard`) is never sent: the
+        flight aborts with the reason, and None is returned."""
+        demand = as_demand(u)  # a bare force is held and commanded as it is
+        built = self.guard.setpoint(demand, stamp_ms, (self.m.link.target_system, self.m.link.target_component))
+        if isinstance(built, str):
+            self.abort(f"setpoint refused{'' if self.now_t() is None else f' at t = {self.now_t():.3f} s'}: {built}")
+            return None
+        msg, sent = built
         self.link.send(msg)
+        self.last_setpoint = msg
         self.setpoints_sent += 1
         return sent
+
+    def _answer_again(self) -> None:
+        """The sample answered last came again (a lockstep bridge re-sends it when the answer was lost): the same
+        setpoint again, without running the law twice."""
+        if self.last_setpoint is not None and not self.finished.done():
+            self.link.send(self.last_setpoint)
+            self.repeats += 1
 
     def on_offboard_ack(self, t0_ms: int | None) -> None:
         """OFFBOARD acknowledged: t = 0 is t0_ms (the bridge's result_param2), else the next sample's stamp."""
@@ -337,9 +415,13 @@ class Flight:
                          f"no vehicle and load state (load: system {m.link.load_system} component "
                          f"{m.link.load_component})")
         await asyncio.sleep(PRESTREAM_S)  # the setpoint stream (>= 2 Hz) must flow before arming and OFFBOARD
+        self._clear_for_take_off()
         ack = await self.command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         if not ack.accepted:
             raise FlightError(f"arming refused ({px4.result_name(ack.result)})", EXIT_ERROR)
+        if self.failsafe:  # armed, but a check failed meanwhile: hand the vehicle back without OFFBOARD
+            await self._end()
+            return
         self.offboard_requested = True
         ack = await self.command("OFFBOARD", mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                  *px4.MODE_OFFBOARD)
@@ -355,6 +437,14 @@ class Flight:
             watchdog.cancel()
             self.progress.done()
         await self._end()
+
+    def _clear_for_take_off(self) -> None:
+        """Before arming: a failsafe already (an implausible state, a refused setpoint) ends the flight here (exit 3,
+        nothing armed), and so does a log that cannot be written (exit 1)."""
+        if self.failsafe:
+            raise FlightError(self.failsafe, EXIT_FAILSAFE)
+        if self.host_faults:
+            raise FlightError(f"{self.host_faults[0]}: not taking off", EXIT_ERROR)
 
     async def _end(self) -> None:
         """Hand the vehicle back (see :class:`HandBack`). A step that fails here is logged and reported, but does
@@ -419,25 +509,34 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
               opened: link.Link | None = None) -> FlightResult:
     """Fly a validated mission against the autopilot at url (or on the link ``opened``); always writes the log
     and the metrics, and the raw MAVLink stream beside the log as a .tlog. See :class:`Flight` for the rest."""
+    key = signing.key_of(m)  # before anything is opened: a bad key file is bad input
     vehicle_link = opened or await link.Link.open(url, m.link.system_id, m.link.component_id)
     load_link = await link.Link.open(load_url, m.link.system_id, m.link.component_id) if load_url else None
+    for channel in filter(None, (vehicle_link, load_link)):
+        if key is not None and not channel.codec.signed:
+            channel.enable_signing(key)
     path = path_points(trajectory_from_mission(m.trajectory), m.sim.duration_s)
     log = FlightLog.open(log_path, m.table, output=m.vehicle.output, desired_path_m=path)
     tlog = link.Tlog(log_path.with_suffix(".tlog"))
+    host_faults: list[str] = []
+    log.on_error = _host_fault(host_faults, log, f"the flight log {log_path}")
+    tlog.on_error = _host_fault(host_faults, log, f"the tlog {log_path.with_suffix('.tlog')}")
     for channel in filter(None, (vehicle_link, load_link)):
         channel.recorder = tlog.write
     exit_code, failsafe = 0, None
     try:
         flight = Flight(m, vehicle_link, load_link, log, hand_back=hand_back, truth=truth,
                         stale_after_s=stale_after_s, quiet=quiet)
+        flight.host_faults = host_faults
         unsubscribe = [c.subscribe(flight.on_message) for c in filter(None, (vehicle_link, load_link))]
         beat = asyncio.create_task(flight.heartbeat())
         try:
             await flight.run()
             failsafe = flight.failsafe
             exit_code = EXIT_FAILSAFE if failsafe else 0
-        except asyncio.CancelledError:  # Ctrl-C: the log is closed below; ask the vehicle to hold
-            log.event(flight.now_t(), "error", "interrupted: HOLD sent")
+        except asyncio.CancelledError as exc:  # Ctrl-C (or SIGTERM): the log is closed below; ask the vehicle to hold
+            by = f" by {exc.args[0]}" if exc.args and isinstance(exc.args[0], str) else ""
+            log.event(flight.now_t(), "error", f"interrupted{by}: HOLD sent")
             flight.send_hold()
             raise
         except FlightError as exc:
@@ -447,14 +546,42 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
             beat.cancel()
             for undo in unsubscribe:
                 undo()
+            _report_refusals(log, flight, [c for c in (vehicle_link, load_link) if c is not None])
         metrics = _metrics(log, failsafe)
         log.write_metrics(metrics)
     finally:
+        tlog.close()  # first: a failure it reports on closing still reaches the flight log
         log.close()
-        tlog.close()
         for channel in filter(None, (vehicle_link, load_link)):
             channel.close()
-    return FlightResult(metrics, failsafe, exit_code, log_path)
+    return FlightResult(metrics, failsafe, exit_code, log_path, tuple(host_faults))
+
+
+def _host_fault(faults: list[str], log: FlightLog, what: str) -> Callable[[str], None]:
+    """The report of a log file that stopped (a full disk): kept, on the terminal, and in the flight log if it
+    still writes. The flight goes on: the control never waits on the disk."""
+    def report(reason: str) -> None:
+        text = f"{what} stopped: {reason}"
+        faults.append(text)
+        print(f"warning: {text}; the flight goes on without it", file=sys.stderr)
+        log.event(None, "warning", f"{text}; the flight goes on without it")
+
+    return report
+
+
+def _report_refusals(log: FlightLog, flight: Flight, channels: list[link.Link]) -> None:
+    """What the links refused, in the log; datagrams from strangers and unsigned frames on the terminal too."""
+    stats = [c.stats for c in channels]
+    alarms = {"datagrams from other addresses": sum(s.strangers for s in stats),
+              "frames without a valid signature": sum(s.unauthenticated for s in stats)}
+    counts = {**alarms, "messages from other systems or components": flight.foreign}
+    refused = ", ".join(f"{n} {what}" for what, n in counts.items() if n)
+    if not refused:
+        return
+    alarm = any(alarms.values())
+    log.event(flight.now_t(), "warning" if alarm else "info", f"link: dropped {refused}")
+    if alarm:
+        print(f"warning: link: dropped {refused}", file=sys.stderr)
 
 
 def _metrics(log: FlightLog, failsafe: str | None) -> dict[str, Any]:

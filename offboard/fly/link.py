@@ -2,8 +2,12 @@
 
 Transport: an :class:`asyncio.DatagramProtocol` feeds each datagram to the kernel's parser (a datagram may carry
 several messages; a bad one is counted as a drop and the rest of the datagram is still read).
-``udpin:HOST:PORT`` binds and learns the peer from its packets (replies go to the latest sender; nothing is
-sent before the first); ``udpout:HOST:PORT`` sends first, from a free local port.
+``udpin:HOST:PORT`` binds and learns the peer from its packets: it is locked to the address of the first datagram
+that held a valid message (signed, with signing on), and datagrams from any other address are then dropped and
+counted (``strangers``); everything, commands included, goes to that peer only, and nothing is sent before it.
+``udpout:HOST:PORT`` sends first, from a free local port, on a connected socket (the system drops datagrams from
+other addresses). With :meth:`Link.enable_signing` every frame sent is MAVLink 2 signed and every frame received
+without a valid signature is dropped and counted (``unauthenticated``).
 A serial device (``/dev/ttyACM0:921600``) is read and written by two small threads through pymavlink's
 ``mavserial`` (pyserial), handing bytes to the same parser on the loop.
 """
@@ -40,24 +44,59 @@ def heartbeat_onboard() -> mavlink.MAVLink_heartbeat_message:
 class Tlog:
     """The raw MAVLink stream as a telemetry log (.tlog), for MAVLink tools (pymavlink's mavlogdump, MAVExplorer,
     QGroundControl): each frame, in or out, preceded by its wall-clock time in microseconds since the Unix
-    epoch as a big-endian uint64. Use ``link.recorder = tlog.write``."""
+    epoch as a big-endian uint64. Use ``link.recorder = tlog.write``.
+
+    Fails soft: a write the system refuses (a full disk) closes the file where it is (every whole frame before
+    it stays readable), keeps the reason in ``error`` and tells ``on_error(reason)`` once; the link, which calls
+    ``write`` before each send, is never stopped by it."""
 
     _stamp = struct.Struct(">Q")
 
-    def __init__(self, path: str | Path) -> None:
-        self._file = open(path, "wb")
+    def __init__(self, path: str | Path, on_error: Callable[[str], None] | None = None) -> None:
+        self._file: Any = open(path, "wb")
+        self.error: str | None = None
+        self.on_error = on_error
+        self.bytes = 0
 
     def write(self, frame: bytes) -> None:
-        self._file.write(self._stamp.pack(time.time_ns() // 1000) + frame)
+        if self._file is None:
+            return
+        record = self._stamp.pack(time.time_ns() // 1000) + frame
+        try:
+            self._file.write(record)
+        except OSError as exc:
+            self._fail(exc)
+            return
+        self.bytes += len(record)
+
+    def _fail(self, exc: OSError) -> None:
+        file, self._file = self._file, None
+        self.error = f"{exc.strerror or exc} (after {self.bytes} bytes)"
+        try:
+            file.close()  # flushes what the buffer still holds, if the disk takes it
+        except OSError:
+            pass
+        if self.on_error is not None:
+            self.on_error(self.error)
 
     def close(self) -> None:
-        self._file.close()
+        if self._file is None:
+            return
+        try:
+            self._file.close()
+        except OSError as exc:
+            self._file = None
+            self.error = f"{exc.strerror or exc} (on close, after {self.bytes} bytes)"
+            if self.on_error is not None:
+                self.on_error(self.error)
+        self._file = None
 
 
 @dataclass
 class LinkStats:
     """Counters: messages received and sent, datagrams received, frames dropped as unparsable, messages lost
-    by a lagging ``messages()`` reader, subscriber exceptions (each also goes to the loop's exception handler)."""
+    by a lagging ``messages()`` reader, subscriber exceptions (each also goes to the loop's exception handler),
+    datagrams dropped for coming from another address than the peer's, frames dropped for their signature."""
 
     rx: int = 0
     tx: int = 0
@@ -65,6 +104,8 @@ class LinkStats:
     drops: int = 0
     queue_overflows: int = 0
     callback_errors: int = 0
+    strangers: int = 0
+    unauthenticated: int = 0
 
 
 Callback = Callable[[mavlink.MAVLink_message], None]
@@ -75,9 +116,14 @@ class _Protocol(asyncio.DatagramProtocol):
         self.link = link
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        if self.link.peer is None or self.link.endpoint.kind == "udpin":
-            self.link.peer = addr
-        self.link.feed(data)
+        link = self.link
+        if link.peer is None:
+            if link.feed(data):
+                link.peer = addr  # locked: the first address that sent a valid message
+        elif addr == link.peer or link.endpoint.kind != "udpin":
+            link.feed(data)
+        else:
+            link.stats.strangers += 1
 
     def error_received(self, exc: Exception) -> None:
         self.link.stats.drops += 1  # e.g. ICMP port unreachable while the peer is not up yet
@@ -91,7 +137,7 @@ class _Serial:
     outgoing: "queue.Queue[bytes | None]" = field(default_factory=queue.Queue)
     running: bool = True
 
-    def start(self, loop: asyncio.AbstractEventLoop, feed: Callable[[bytes], None]) -> None:
+    def start(self, loop: asyncio.AbstractEventLoop, feed: Callable[[bytes], object]) -> None:
         serial = self.port.port  # pyserial's Serial under mavserial
 
         def read() -> None:  # block for one byte (at most the port's timeout), then take what is waiting
@@ -140,6 +186,11 @@ class Link:
     def system_id(self) -> int:
         return self.codec.srcSystem
 
+    def enable_signing(self, secret_key: bytes) -> None:
+        """MAVLink 2 signing: sign every frame sent, drop (and count) every frame received without a valid
+        signature."""
+        self.codec.enable_signing(secret_key)
+
     @property
     def component_id(self) -> int:
         return self.codec.srcComponent
@@ -177,11 +228,12 @@ class Link:
         return link
 
     # ---- receiving -------------------------------------------------------------------------------------------
-    def feed(self, data: bytes) -> None:
-        """Parse one datagram (or serial chunk); every message is handed to the subscribers."""
+    def feed(self, data: bytes) -> int:
+        """Parse one datagram (or serial chunk); every message is handed to the subscribers. Returns how many."""
         self.stats.datagrams += 1
         parsed = parse_datagram(self.codec, data, stream=self.endpoint.kind == "serial")
         self.stats.drops += parsed.drops
+        self.stats.unauthenticated += parsed.unauthenticated
         for msg in parsed.messages:
             self.stats.rx += 1
             if self.recorder is not None:
@@ -193,6 +245,7 @@ class Link:
                     self.stats.callback_errors += 1
                     asyncio.get_running_loop().call_exception_handler(
                         {"message": f"subscriber {callback!r} failed on {msg.get_type()}", "exception": exc})
+        return len(parsed.messages)
 
     def subscribe(self, callback: Callback) -> Callable[[], None]:
         """Call callback(msg) for every message received (on the loop); returns the unsubscribe function."""
@@ -251,7 +304,7 @@ class Link:
         self.stats.tx += 1
 
     async def command_long(self, target_system: int, target_component: int, command: int, *params: float,
-                           timeout_s: float = 0.5, retries: int = 3) -> CommandAck:
+                           timeout_s: float = 0.5, retries: int = 5) -> CommandAck:
         """Send COMMAND_LONG and wait for the COMMAND_ACK of that command from that target, retrying.
 
         MAV_RESULT_IN_PROGRESS extends the wait without a resend. Raises CommandTimeout after all retries.

@@ -20,8 +20,10 @@ from pathlib import Path
 from offboard.fly import app, link
 from offboard.kernel import mission as mission_mod
 from offboard.kernel.errors import BadInput
+from offboard.kernel.mavlink import signing
 
 BRIDGE_START_TIMEOUT_S = 60.0
+LOCKSTEP_STALE_FACTOR = 3.0  # lockstep: no fresh state for this many lockstep_timeout_s before the failsafe
 
 
 class SitlError(BadInput):
@@ -68,11 +70,21 @@ async def stop_bridge(process: asyncio.subprocess.Process) -> None:
             await process.wait()
 
 
+def lockstep_stale_s(m: mission_mod.Mission) -> float:
+    """The app's staleness limit in lockstep, where the wall clock is not the flight's: well above the bridge's
+    run-on (``autopilot.lockstep_timeout_s``, after which it steps in real time), so that the app never gives up
+    at the moment the bridge would resume; a lost datagram is re-sent within a few periods anyway."""
+    return max(m.link.telemetry_timeout_s, LOCKSTEP_STALE_FACTOR * m.autopilot.lockstep_timeout_s)
+
+
 async def fly_in_sitl(m: mission_mod.Mission, mission_path: str | None, overrides: list[str], *, lockstep: bool,
                       log_path: Path, quiet: bool = False) -> app.FlightResult:
     """Start the bridge, fly the mission against it over UDP, stop the bridge."""
+    key = signing.key_of(m)  # the bridge reads the same file (it flies the same mission)
     vehicle_link = await link.Link.open("udpin:127.0.0.1:0", m.link.system_id, m.link.component_id)
     assert vehicle_link.local is not None, "an open link is bound"
+    if key is not None:
+        vehicle_link.enable_signing(key)
     stderr_path = log_path.with_suffix(".sitl.txt")
     try:
         process = await start_bridge(mission_path, overrides, vehicle_link.local[1], lockstep, stderr_path)
@@ -80,8 +92,7 @@ async def fly_in_sitl(m: mission_mod.Mission, mission_path: str | None, override
         vehicle_link.close()
         raise
     try:
-        # In lockstep the wall clock is not the flight's: staleness is judged against the bridge's run-on.
-        stale = max(m.link.telemetry_timeout_s, m.autopilot.lockstep_timeout_s) if lockstep else None
+        stale = lockstep_stale_s(m) if lockstep else None
         return await app.fly(m, "", log_path=log_path, hand_back=app.HandBack.HOLD_AND_DISARM,
                              truth=app.GroundTruth.of_sitl(m), stale_after_s=stale, quiet=quiet,
                              opened=vehicle_link)

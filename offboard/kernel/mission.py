@@ -68,6 +68,17 @@ def in_range(low: int, high: int) -> Check:
     return check
 
 
+def within(low: float, high: float, *, open_low: bool = False, open_high: bool = False) -> Check:
+    """A number in [low, high], either end open when asked."""
+    def check(value: Any) -> str | None:
+        above = value > low if open_low else value >= low
+        below = value < high if open_high else value <= high
+        interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+        return None if above and below else f"must be in {interval}, got {value}"
+
+    return check
+
+
 def key(default: Any = dataclasses.MISSING, check: Check | None = None, doc: str = "") -> Any:
     """A mission key: its default (none: required), its range check and a one-line description."""
     meta = {"check": check, "doc": doc}
@@ -79,9 +90,23 @@ def key(default: Any = dataclasses.MISSING, check: Check | None = None, doc: str
 @dataclass(frozen=True)
 class Vehicle:
     mass_kg: float = key(check=positive, doc="M, the vehicle's mass")
-    output: str = key("thrust_body", one_of("thrust_body", "acceleration"), "what goes on the wire")
+    output: str = key("thrust_body", one_of("thrust_body", "acceleration", "attitude"), "what goes on the wire")
     max_thrust_n: Vec3 = key((20.0, 20.0, 40.0), positive, "per body FRD axis, normalises thrust_body")
     yaw_deg: float = key(0.0, finite, "heading held while tracking (ENU, counter-clockwise from East)")
+    max_acceleration_m_s2: float = key(20.0, positive, "acceleration output: the largest ||a_sp|| sent (beyond: "
+                                       "not sent, HOLD)")
+    max_tilt_deg: float = key(60.0, positive, "acceleration and attitude outputs: the largest tilt of the thrust "
+                              "from the vertical sent (beyond: not sent, HOLD)")
+    kind: str = key("fully_actuated", one_of("fully_actuated", "quadrotor"),
+                    "the bridge's vehicle: an ideal force source, or a quadrotor behind PX4's multicopter chain")
+    inertia_kg_m2: Vec3 = key((0.025, 0.025, 0.030), positive,
+                              "quadrotor: principal moments of inertia about FRD (SIH_IXX, SIH_IYY, SIH_IZZ)")
+    arm_length_m: float = key(0.17, positive, "quadrotor: centre of mass to each rotor, X layout (SIH_L_ROLL)")
+    motor_time_constant_s: float = key(0.05, non_negative, "quadrotor: first-order response of each rotor (SIH_T_TAU)")
+    max_rotor_thrust_n: float | None = key(None, positive, "quadrotor: one rotor's maximum thrust; default: hover "
+                                           "of vehicle and load takes half of the four rotors' total")
+    rotor_moment_ratio_m: float = key(0.05, non_negative, "quadrotor: yaw moment per newton of rotor thrust "
+                                      "(CA_ROTOR*_KM)")
 
 
 @dataclass(frozen=True)
@@ -143,6 +168,12 @@ class ControllerModel:
     vehicle_mass_kg: float | None = key(None, positive, "default: the plant's")
     load_mass_kg: float | None = key(None, positive, "default: the plant's")
     cable_length_m: float | None = key(None, positive, "default: the plant's")
+    tilt_inverse_s: Vec3 | None = key(None, finite, "(a1, a2, a3): 1/H ~ 1 + a1 s + a2 s^2 + a3 s^3 of the inner "
+                                      "loop's tilt response, a1 its time constant, s; default: the bridge's vehicle's")
+    thrust_inverse_s: Vec3 | None = key(None, finite, "the same for the collective thrust's response; default: the "
+                                        "bridge's vehicle's")
+    hover_thrust: float | None = key(None, within(0.0, 1.0, open_low=True, open_high=True),
+                                     "collective thrust (0..1) that carries vehicle and load; default: the bridge's")
 
 
 PAPER_GAINS: dict[str, float] = {
@@ -185,12 +216,21 @@ class ControllerConfig:
     k_dtau: float = key(PAPER_GAINS["k_dtau"], positive, "adaptation gain of d_tau, (80)")
     k_Dtau: float = key(PAPER_GAINS["k_Dtau"], positive, "adaptation gain of D_tau, (80)")
     proj_delta: float = key(PAPER_GAINS["proj_delta"], positive, "delta of the projection, Remark 6.1")
+    inner_loop_compensation: bool | None = key(None, doc="step 7 (docs/inner_loop.md): the force through the "
+                                               "inner loop's inverse; default: true for a quadrotor")
+    k_f: float | None = key(None, positive, "step 7 (first-order inner loop): rate the delivered force is pulled "
+                            "onto u, 1/s; default: 1/tau_a (tilt), 1/tau_s (thrust)")
+    gamma_f: float = key(math.inf, positive, "step 7 (first-order inner loop): weight of the force error in V_7, "
+                         "1/kg^2; inf: no cross term")
+    acceleration_observer_rate_1_s: float = key(100.0, non_negative, "step 7: rate the winds of u_dot are fitted to "
+                                                "the measured accelerations, 1/s; 0: the estimates' winds (11)")
     model: ControllerModel = field(default_factory=ControllerModel)
 
 
 @dataclass(frozen=True)
 class LinkConfig:
-    url: str = key("udpin:0.0.0.0:14540", doc="for --connect")
+    url: str = key("udpin:127.0.0.1:14540", doc="fly --connect with no URL (or the word mission); loopback: name "
+                   "the one interface to a real vehicle, with signing on")
     system_id: int = key(1, in_range(1, 255), "the app's own system id")
     component_id: int = key(191, in_range(1, 255), "the app's own component id (onboard computer)")
     target_system: int = key(1, in_range(1, 255), "the autopilot's system id")
@@ -201,6 +241,21 @@ class LinkConfig:
     telemetry_timeout_s: float = key(0.1, positive, "no fresh state for this long: hold")
     tension_warn_n: float = key(0.5, non_negative, "warn when the predicted cable tension (5) falls below this")
     connect_timeout_s: float = key(10.0, positive, "wait this long for the autopilot's HEARTBEAT and state")
+    # The tracking envelope (in flight) and the plausibility of telemetry (always): leaving either is a failsafe.
+    max_error_m: float = key(100.0, positive, "load position error ||p - p_*|| above this in flight: hold")
+    max_speed_m_s: float = key(20.0, positive, "vehicle speed ||V|| above this in flight: hold")
+    max_slack_s: float = key(1.0, non_negative, "cable slack (WINCH_STATUS tension <= 0; without it the "
+                             "predicted tension (5)) for longer than this in all, in flight: hold")
+    max_accel_m_s2: float = key(1000.0, positive, "a body's velocity changing faster than this between two "
+                                "samples: implausible telemetry, hold")
+    jump_tolerance_m: float = key(0.25, positive, "a body's position may move this much beyond |V| dt between two "
+                                  "samples (sensor noise)")
+    jump_tolerance_m_s: float = key(0.1, positive, "a body's velocity may change this much beyond max_accel_m_s2 "
+                                    "dt between two samples (sensor noise)")
+    cable_tolerance_m: float = key(0.3, positive, "|P - p| off load.cable_length_m by more than this: "
+                                   "implausible telemetry, hold")
+    max_stamp_jump_s: float = key(2.0, positive, "a state stamped this much after the previous one (or after the "
+                                  "staleness limit, if longer): implausible telemetry, hold")
 
 
 @dataclass(frozen=True)
@@ -214,6 +269,44 @@ class AutopilotConfig:
     component_id: int = key(1, in_range(1, 255), "the emulated autopilot's component id")
     load_component_id: int = key(25, in_range(1, 255), "the component the load's ODOMETRY comes from")
     accept_force_setpoints: bool = key(False, doc="experimental: take FORCE_SET setpoints (PX4 refuses them)")
+    # PX4's multicopter chain of the quadrotor (vehicle.kind = "quadrotor"): PX4's parameters, PX4's defaults.
+    mc_roll_p: float = key(6.5, positive, "PX4 MC_ROLL_P: roll rate setpoint per rad of roll error, 1/s")
+    mc_pitch_p: float = key(6.5, positive, "PX4 MC_PITCH_P: pitch rate setpoint per rad of pitch error, 1/s")
+    mc_yaw_p: float = key(2.8, positive, "PX4 MC_YAW_P: yaw rate setpoint per rad of yaw error, 1/s")
+    mc_yaw_weight: float = key(0.4, within(0.0, 1.0), "PX4 MC_YAW_WEIGHT: share of the yaw error acted on")
+    mc_rollrate_max: float = key(220.0, positive, "PX4 MC_ROLLRATE_MAX: roll rate setpoint limit, deg/s")
+    mc_pitchrate_max: float = key(220.0, positive, "PX4 MC_PITCHRATE_MAX: pitch rate setpoint limit, deg/s")
+    mc_yawrate_max: float = key(200.0, positive, "PX4 MC_YAWRATE_MAX: yaw rate setpoint limit, deg/s")
+    mc_rollrate_p: float = key(0.15, non_negative, "PX4 MC_ROLLRATE_P: normalised torque per rad/s")
+    mc_rollrate_i: float = key(0.2, non_negative, "PX4 MC_ROLLRATE_I: normalised torque per rad")
+    mc_rollrate_d: float = key(0.003, non_negative, "PX4 MC_ROLLRATE_D: normalised torque per rad/s^2")
+    mc_rollrate_ff: float = key(0.0, non_negative, "PX4 MC_ROLLRATE_FF: feed-forward of the rate setpoint")
+    mc_rollrate_k: float = key(1.0, non_negative, "PX4 MC_ROLLRATE_K: gain multiplying P, I and D")
+    mc_rr_int_lim: float = key(0.3, non_negative, "PX4 MC_RR_INT_LIM: roll rate integrator limit")
+    mc_pitchrate_p: float = key(0.15, non_negative, "PX4 MC_PITCHRATE_P: normalised torque per rad/s")
+    mc_pitchrate_i: float = key(0.2, non_negative, "PX4 MC_PITCHRATE_I: normalised torque per rad")
+    mc_pitchrate_d: float = key(0.003, non_negative, "PX4 MC_PITCHRATE_D: normalised torque per rad/s^2")
+    mc_pitchrate_ff: float = key(0.0, non_negative, "PX4 MC_PITCHRATE_FF: feed-forward of the rate setpoint")
+    mc_pitchrate_k: float = key(1.0, non_negative, "PX4 MC_PITCHRATE_K: gain multiplying P, I and D")
+    mc_pr_int_lim: float = key(0.3, non_negative, "PX4 MC_PR_INT_LIM: pitch rate integrator limit")
+    mc_yawrate_p: float = key(0.2, non_negative, "PX4 MC_YAWRATE_P: normalised torque per rad/s")
+    mc_yawrate_i: float = key(0.1, non_negative, "PX4 MC_YAWRATE_I: normalised torque per rad")
+    mc_yawrate_d: float = key(0.0, non_negative, "PX4 MC_YAWRATE_D: normalised torque per rad/s^2")
+    mc_yawrate_ff: float = key(0.0, non_negative, "PX4 MC_YAWRATE_FF: feed-forward of the rate setpoint")
+    mc_yawrate_k: float = key(1.0, non_negative, "PX4 MC_YAWRATE_K: gain multiplying P, I and D")
+    mc_yr_int_lim: float = key(0.3, non_negative, "PX4 MC_YR_INT_LIM: yaw rate integrator limit")
+    mc_airmode: int = key(0, in_range(0, 2), "PX4 MC_AIRMODE: 0 off, 1 roll/pitch, 2 roll/pitch/yaw")
+    mpc_thr_hover: float | None = key(None, within(0.1, 0.8), "PX4 MPC_THR_HOVER: the hover thrust PX4 believes "
+                                      "in; default: the bridge's true hover fraction of vehicle and load")
+    mpc_thr_min: float = key(0.12, within(0.0, 1.0), "PX4 MPC_THR_MIN: least collective thrust of the "
+                             "acceleration mapping")
+    mpc_thr_max: float = key(1.0, within(0.0, 1.0, open_low=True), "PX4 MPC_THR_MAX: largest collective thrust "
+                             "of the acceleration mapping")
+    mpc_thr_xy_marg: float = key(0.3, within(0.0, 1.0), "PX4 MPC_THR_XY_MARG: horizontal thrust kept when the "
+                                 "vertical saturates")
+    mpc_tiltmax_air: float = key(45.0, within(0.0, 90.0, open_low=True, open_high=True),
+                                 "PX4 MPC_TILTMAX_AIR: tilt limit of the acceleration mapping, deg")
+    mpc_acc_decouple: bool = key(True, doc="PX4 MPC_ACC_DECOUPLE: tilt from the horizontal acceleration alone")
 
 
 @dataclass(frozen=True)
@@ -237,6 +330,18 @@ class Faults:
     seed: int = key(0, non_negative, "seed of the fault injection")
 
 
+def system_ids(value: Any) -> str | None:
+    return None if all(1 <= v <= 255 for v in value) else f"every system id must be in [1, 255], got {list(value)}"
+
+
+@dataclass(frozen=True)
+class Security:
+    signing_key_file: str = key("", doc="MAVLink 2 signing, both sides: a file of 64 hex characters (32 bytes), mode "
+                                "0600 (slungload keygen FILE); unsigned frames are dropped; empty: no signing")
+    command_system_ids: tuple[int, ...] = key((245, 255), system_ids, "the bridge obeys commands and setpoints from "
+                                              "link.system_id and these only (245 MAVSDK, 255 QGC, MAVProxy)")
+
+
 @dataclass(frozen=True)
 class Sim:
     duration_s: float = key(60.0, positive, "flight time from t = 0 (--duration overrides)")
@@ -257,9 +362,82 @@ class Mission:
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     faults: Faults = field(default_factory=Faults)
+    security: Security = field(default_factory=Security)
     sim: Sim = field(default_factory=Sim)
     source: str = field(default="<mission>", compare=False)
     table: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)  # as parsed, overrides applied
+
+
+# ---- what no mission may hold, whatever its key's own check says (every number, every key) ---------------------
+MAX_MISSION_BYTES = 1 << 20          # a mission file larger than this is not read (nor is /dev/urandom)
+MAX_NESTING = 16                     # tables and lists nested deeper than this are not a mission
+MAX_MAGNITUDE = 1e6                  # no number of a mission is larger than this (in its own unit)
+MAX_NAME_CHARS = 100
+MAX_INTEGER = 2**63 - 1                # integers (ids, seeds) fit in 64 bits
+# The only keys where an infinite value means something (no bound, no limit); NaN is never a value.
+INFINITE_ALLOWED = frozenset({"controller.V_bar_1", "controller.V_bar_2", "controller.gamma_f", "plant.max_force_n"})
+# Upper bounds tighter than MAX_MAGNITUDE: timeouts that must end, rates and durations a run can hold in memory.
+UPPER_BOUNDS: dict[str, float] = {
+    "link.telemetry_timeout_s": 10.0, "link.connect_timeout_s": 600.0, "autopilot.offboard_loss_timeout_s": 60.0,
+    "autopilot.lockstep_timeout_s": 60.0, "link.max_stamp_jump_s": 60.0, "sim.duration_s": 3600.0,
+    "link.max_slack_s": 3600.0, "sim.max_slack_s": 3600.0, "link.rate_hz": 1000.0, "autopilot.telemetry_hz": 1000.0,
+    "sim.sample_hz": 10000.0, "faults.delay_s": 10.0, "faults.jitter_s": 10.0,
+}
+# Lower bounds of physical sizes whose division would overflow: a gram, a millimetre.
+LOWER_BOUNDS: dict[str, float] = {
+    "vehicle.mass_kg": 1e-3, "load.mass_kg": 1e-3, "load.cable_length_m": 1e-3,
+    "controller.model.vehicle_mass_kg": 1e-3, "controller.model.load_mass_kg": 1e-3,
+    "controller.model.cable_length_m": 1e-3, "trajectory.period_s": 1e-3,
+}
+
+
+def _numbers(value: Any) -> list[float]:
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return []
+    if isinstance(value, tuple):
+        return [x for v in value for x in _numbers(v)]
+    return [value] if isinstance(value, (int, float)) else []
+
+
+def plain_name(value: Any) -> str | None:
+    """A mission name makes a log file's name: no directory, no hidden file, no control character."""
+    bad = ("/" in value or "\\" in value or value.startswith(".") or not value.strip()
+           or len(value) > MAX_NAME_CHARS or any(not ch.isprintable() for ch in value))
+    return (f"must be a plain file name (no '/' or '\\', not starting with '.', at most {MAX_NAME_CHARS} "
+            f"printable characters), got {value!r}") if bad else None
+
+
+def sane(full: str, value: Any) -> str | None:
+    """Why a key's value is absurd whatever its own check says: NaN, an infinity where none is meant, a number
+    above MAX_MAGNITUDE (or the key's UPPER_BOUNDS) or below its LOWER_BOUNDS, a name that would leave the log
+    directory."""
+    if full == "name" and isinstance(value, str):
+        return plain_name(value)
+    numbers = _numbers(value)
+    if any(isinstance(x, float) and math.isnan(x) for x in numbers):
+        return f"must be a number, got {value}"
+    finite_numbers = [x for x in numbers if not (isinstance(x, float) and math.isinf(x))]
+    if len(finite_numbers) < len(numbers) and full not in INFINITE_ALLOWED:
+        return f"must be finite, got {value}"
+    bound = UPPER_BOUNDS.get(full, MAX_MAGNITUDE)
+    too_big = [x for x in finite_numbers if abs(x) > (MAX_INTEGER if isinstance(x, int) else bound)]
+    if too_big:
+        return f"must be at most {MAX_INTEGER if isinstance(too_big[0], int) else bound:g} in magnitude, got {value}"
+    if full in LOWER_BOUNDS and any(x < LOWER_BOUNDS[full] for x in finite_numbers):
+        return f"must be at least {LOWER_BOUNDS[full]:g}, got {value}"
+    return None
+
+
+def _depth_reason(table: Any) -> str | None:
+    """Whether a parsed table nests deeper than MAX_NESTING (checked without recursion)."""
+    stack = [(table, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > MAX_NESTING:
+            return f"tables and lists nested deeper than {MAX_NESTING} levels: not a mission"
+        children = node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
+        stack.extend((child, depth + 1) for child in children if isinstance(child, (dict, list)))
+    return None
 
 
 def _convert(source: str, name: str, hint: Any, value: Any) -> Any:
@@ -272,12 +450,14 @@ def _convert(source: str, name: str, hint: Any, value: Any) -> Any:
     if hint in (float, float | None):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise fail("a number")
+        if isinstance(value, int) and abs(value) > MAX_INTEGER:
+            raise fail(f"a number of at most {MAX_MAGNITUDE:g} in magnitude")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise fail("an integer")
         return value
-    if hint is bool:
+    if hint in (bool, bool | None):
         if not isinstance(value, bool):
             raise fail("true or false")
         return value
@@ -301,6 +481,10 @@ def _convert(source: str, name: str, hint: Any, value: Any) -> Any:
         if not isinstance(value, list):
             raise fail("a list of [x, y, z] points")
         return tuple(_convert(source, name, Vec3, v) for v in value)
+    if hint == tuple[int, ...]:
+        if not isinstance(value, list):
+            raise fail("a list of integers")
+        return tuple(_convert(source, name, int, v) for v in value)
     raise TypeError(f"unsupported mission type {text}")  # a programming error, not bad input
 
 
@@ -327,6 +511,7 @@ def _build(cls: type, table: Any, source: str, prefix: str, overlay: dict[str, A
         value = _convert(source, full, hints[name], table[name])
         check = f.metadata.get("check")
         reason = check(value) if check and value is not None else None
+        reason = reason or sane(full, value)
         if reason:
             raise MissionError(source, full, reason)
         values[name] = value
@@ -341,8 +526,10 @@ def parse_override(assignment: str) -> tuple[str, Any]:
         raise MissionError("--set", assignment, "expected KEY=VALUE")
     try:
         value = tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError):
         value = text.strip()
+    if reason := _depth_reason(value):
+        raise MissionError("--set", name, reason)
     return name, value
 
 
@@ -389,15 +576,34 @@ def load(path: str | Path | None, overrides: list[str] | None = None) -> Mission
         text, source = default_mission_text(), "<default>"
     else:
         source = str(path)
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise MissionError(source, "", f"cannot read the mission: {exc.strerror}") from None
+        text = read_mission_text(path)
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise MissionError(source, "", f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise MissionError(source, "", f"tables and lists nested deeper than {MAX_NESTING} levels: not a "
+                           "mission") from None
+    if reason := _depth_reason(table):
+        raise MissionError(source, "", reason)
     return from_table(apply_overrides(table, overrides or []), source)
+
+
+def read_mission_text(path: str | Path) -> str:
+    """A mission file's text: at most MAX_MISSION_BYTES (a device or a huge file is refused, not read to its end),
+    UTF-8 (binary garbage is refused)."""
+    source = str(path)
+    try:
+        with open(path, "rb") as stream:
+            data = stream.read(MAX_MISSION_BYTES + 1)
+    except OSError as exc:
+        raise MissionError(source, "", f"cannot read the mission: {exc.strerror or exc}") from None
+    if len(data) > MAX_MISSION_BYTES:
+        raise MissionError(source, "", f"larger than {MAX_MISSION_BYTES} bytes: not a mission file")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MissionError(source, "", f"not UTF-8 text (byte {exc.start}): not a mission file") from None
 
 
 def default_mission_text() -> str:

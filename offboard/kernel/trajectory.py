@@ -1,4 +1,5 @@
-"""Desired load trajectories p_*(t) with exact derivatives of order 0..5 (the law needs p_* in C^5, (6b)).
+"""Desired load trajectories p_*(t) with exact derivatives of order 0..5 (the law needs p_* in C^5, (6b)), and on
+request up to order 7 (:data:`HIGHEST_ORDER`, for the inner-loop compensation).
 
 Every trajectory answers ``jet(t, order)``: the array (p_*, p_*', ..., p_*^(order)) of shape (order+1, 3) for a
 scalar t, or (order+1, N, 3) for N times; m, m/s, m/s**2, m/s**3 (jerk), m/s**4 (snap), m/s**5 (crackle), ENU.
@@ -28,6 +29,9 @@ from offboard.kernel import mission as mission_mod
 
 Array = NDArray[np.float64]
 MAX_ORDER = 5
+# Asked for explicitly, orders up to this one: the inner-loop compensation differentiates the law three times
+# along the closed loop (docs/inner_loop.md), which takes p_*^(6) and p_*^(7). The default order stays MAX_ORDER.
+HIGHEST_ORDER = 7
 WAYPOINT_DEGREE = 11
 
 
@@ -57,8 +61,8 @@ def rotation(axis: int, angle_rad: float) -> Array:
 
 
 def _check_order(order: int) -> None:
-    if not 0 <= order <= MAX_ORDER:
-        raise TrajectoryError(f"derivative order must be in 0..{MAX_ORDER}, got {order}")
+    if not 0 <= order <= HIGHEST_ORDER:
+        raise TrajectoryError(f"derivative order must be in 0..{HIGHEST_ORDER}, got {order}")
 
 
 def _shape(values: Array, scalar: bool) -> Array:
@@ -115,11 +119,11 @@ class Lemniscate:
         local = ca.vertcat(ca.sin(2 * w * t), ca.cos(w * t), 0) * radius_m / (ca.sin(w * t) ** 2 + 1)
         p = ca.DM(center_m) + ca.DM(rotation) @ (local + ca.DM([0.0, 0.0, height_m]))
         rows = [p]
-        for _ in range(MAX_ORDER):
+        for _ in range(HIGHEST_ORDER):
             rows.append(ca.jacobian(rows[-1], t))
         self._f = ca.Function("lemniscate_jet", [t], [ca.horzcat(*rows)])
         # The control loop asks for one time at a time: call through preallocated buffers (no conversions).
-        self._t, self._out = np.zeros(1), np.zeros(3 * (MAX_ORDER + 1))
+        self._t, self._out = np.zeros(1), np.zeros(3 * (HIGHEST_ORDER + 1))
         self._buffer, self._trigger = self._f.buffer()
         self._buffer.set_arg(0, self._t.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
         self._buffer.set_res(0, self._out.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
@@ -129,10 +133,10 @@ class Lemniscate:
         if np.ndim(t) == 0:
             self._t[0] = t
             self._trigger()
-            return self._out.reshape(MAX_ORDER + 1, 3)[: order + 1].copy()  # column-major (3, 6) = rows of 3
+            return self._out.reshape(HIGHEST_ORDER + 1, 3)[: order + 1].copy()  # column-major (3, 8) = rows of 3
         ts = np.atleast_1d(np.asarray(t, dtype=float))
-        values = np.asarray(self._f(ts.reshape(1, -1)))  # (3, 6 N): column blocks per time
-        out = values.reshape(3, ts.size, MAX_ORDER + 1).transpose(2, 1, 0)[: order + 1]
+        values = np.asarray(self._f(ts.reshape(1, -1)))  # (3, 8 N): column blocks per time
+        out = values.reshape(3, ts.size, HIGHEST_ORDER + 1).transpose(2, 1, 0)[: order + 1]
         return _shape(out, np.ndim(t) == 0)
 
 
@@ -152,7 +156,7 @@ class Waypoints:
         rest = [(k, np.zeros(3)) for k in range(1, (WAYPOINT_DEGREE + 1) // 2)]
         spline = make_interp_spline(times, points, k=WAYPOINT_DEGREE, bc_type=(rest, rest))
         self.start_s, self.end_s = float(times[0]), float(times[-1])
-        self._splines: list[BSpline] = [spline] + [spline.derivative(k) for k in range(1, MAX_ORDER + 1)]
+        self._splines: list[BSpline] = [spline] + [spline.derivative(k) for k in range(1, HIGHEST_ORDER + 1)]
         self._first, self._last = points[0], points[-1]
 
     def jet(self, t: float | ArrayLike, order: int = MAX_ORDER) -> Array:

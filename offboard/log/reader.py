@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
@@ -58,7 +59,7 @@ def read_stream(path: str | Path) -> StreamedLog:
                     elif isinstance(item, Metadata):
                         metas.append(item)
             complete = True
-        except (McapError, ValueError, EOFError, OSError, KeyError) as exc:
+        except (McapError, ValueError, EOFError, OSError, KeyError, struct.error) as exc:  # struct: cut in a record
             error = f"{type(exc).__name__}: {exc}"
     return StreamedLog(schemas, channels, messages, metas, complete, error)
 

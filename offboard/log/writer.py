@@ -31,6 +31,11 @@ Time: each message carries its flight time ``t`` (s; t = 0 at OFFBOARD) as a JSO
 the Unix epoch at the first record (so Foxglove replays at flight speed also for lockstep runs, which are
 faster than real time); the publish time equals it (the wall clock is in /state's ``wall_s``).
 
+Host faults: a write that fails (a full disk, ENOSPC; a file size limit) stops the file there, never the caller:
+the error is kept (:attr:`FlightLog.error`, and ``on_error(reason)`` is called once), every later write is dropped,
+and the records go on into memory, so the metrics are still computed. What was written before stays readable as a
+truncated log (``review --recover``).
+
 Crash safety: the file is written without a user-space buffer, and a chunk is finished when it holds
 ``chunk_period_s`` of flight time or of wall time (default 0.5 s), or ``chunk_size`` bytes of messages (64 KiB
 uncompressed), whichever comes first, and always after a whole record; so a kill -9 loses only the open
@@ -54,7 +59,7 @@ import time
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from mcap.writer import CompressionType, IndexType, Writer
@@ -77,16 +82,27 @@ INDEX_TYPES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA
 
 class _DirectFile:
     """A write-only file with no user-space buffer: each write the MCAP writer makes (a whole chunk and its
-    indexes) reaches the operating system at once, so a killed process loses only what is still in memory."""
+    indexes) reaches the operating system at once, so a killed process loses only what is still in memory.
+
+    Fails soft: the first write the system refuses (a full disk) is kept in ``error`` (and told to ``on_error``),
+    and from then on nothing more is written; the writer above goes on as if it had been."""
 
     def __init__(self, path: Path) -> None:
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         self._position = 0
+        self.error: str | None = None
+        self.on_error: Callable[[str], None] | None = None
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
         view = memoryview(data)
-        while view:
-            view = view[os.write(self._fd, view):]
+        if self.error is None:
+            try:
+                while view:
+                    view = view[os.write(self._fd, view):]
+            except OSError as exc:
+                self.error = f"{exc.strerror or exc} (after {self._position + len(data) - len(view)} bytes)"
+                if self.on_error is not None:
+                    self.on_error(self.error)
         self._position += len(data)
         return len(data)
 
@@ -100,7 +116,11 @@ class _DirectFile:
         os.fsync(self._fd)
 
     def close(self) -> None:
-        os.close(self._fd)
+        try:
+            os.close(self._fd)
+        except OSError as exc:  # a network file system may report a failed write only now
+            if self.error is None:
+                self.error = f"{exc.strerror or exc} (on close)"
 
 
 _ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
@@ -211,7 +231,11 @@ class FlightLog:
         viz_rate_hz : rate of /tf and /scene in flight time (None: every record).
         """
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _DirectFile(path).close()  # can the file be made at all? (a write that fails later fails soft)
+        except OSError as exc:
+            raise LogError(f"{path}: cannot write the log: {exc.strerror or exc}") from None
         if output is None:
             vehicle = mission_table.get("vehicle", {})
             output = str(vehicle.get("output", "thrust_body")) if isinstance(vehicle, dict) else "thrust_body"
@@ -235,6 +259,22 @@ class FlightLog:
         self._writer.add_metadata("git", {"revision": git_revision()})
         self._writer.add_metadata("log", {"format_version": LOG_FORMAT_VERSION, "xi_layout": XI_LAYOUT,
                                           "output": self._output, "time": "t: flight time, s; log_time: t + epoch"})
+
+    @property
+    def error(self) -> str | None:
+        """Why the file stopped being written (a full disk), or None: the records since are in memory only."""
+        return self._file.error
+
+    @property
+    def on_error(self) -> Callable[[str], None] | None:
+        """Called once with the reason when the file stops being written (at once if it already has)."""
+        return self._file.on_error
+
+    @on_error.setter
+    def on_error(self, callback: Callable[[str], None] | None) -> None:
+        self._file.on_error = callback
+        if callback is not None and self._file.error is not None:
+            callback(self._file.error)
 
     @property
     def wall_s(self) -> float:

@@ -7,9 +7,12 @@ Two closed loops, two functions:
   CasADi's AD), sampled at ``sim.sample_hz``. Taut, (4) is exactly the bridge's physics; a tension <= 0 there
   is where a real cable would go slack, and counts as slack;
 - :func:`simulate_sampled`: the app's loop, one :class:`offboard.control.period.ControlPeriod` per period
-  (u = u_cl(t_k, z_k, xi_k) held, xi integrated over the period), the plant stepped over each period with the
-  force and the winds held, as the SITL bridge steps it: the bridge's own :class:`sim_bridge.plant.Plant`
-  (slack-capable with ``plant.cable_model = "hybrid"``, the default; (4) with ``"rigid"``). Samples at the rate.
+  (u = u_cl(t_k, z_k, xi_k) held, xi integrated over the period), flown by the SITL bridge's own emulated
+  autopilot, sans-IO (:class:`sim_bridge.autopilot.Autopilot`): each period the app's output mode turns u into
+  the mission's setpoint, the autopilot takes it as MAVLink bytes and steps once, so the vehicle
+  (``vehicle.kind``: the fully actuated one, or the quadrotor behind the emulated PX4 chain) and the bridge's
+  plant (slack-capable with ``plant.cable_model = "hybrid"``, the default; (4) with ``"rigid"``) are those
+  ``fly`` flies, one implementation. Samples at the rate.
 
 Winds and plant: the bridge's (:mod:`sim_bridge.scenario`): constant winds, the paper's sinusoidal winds of
 simulation (5), Dryden turbulence.
@@ -30,15 +33,20 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
 from scipy.integrate import solve_ivp
 
 from offboard.control import compiled, law
+from offboard.control.compensation import InnerLoop
 from offboard.control.controller import Controller
 from offboard.control.period import BALL_TOLERANCE, ControlPeriod, OutOfDomain, domain_reason
 from offboard.kernel import mission as mission_mod
 from offboard.kernel import trajectory
+from offboard.kernel.mavlink.codec import Codec, parse_datagram
+from offboard.kernel.mavlink.setpoints import Demand, output_mode
 from offboard.kernel.model import disturbances, tension
 from sim_bridge import scenario
+from sim_bridge.autopilot import LOAD_STREAMS, MODE_OFFBOARD, VEHICLE_STREAMS
 from sim_bridge.plant import Plant, PlantError
 
 Array = NDArray[np.float64]
@@ -275,13 +283,14 @@ def _finish(run: _Run, ts: list[Array], ys: list[Array], start: float, count: in
 def _simulate_sampled(run: _Run, duration: float, rate_hz: float, progress: Progress | None,
                       progress_every_s: float) -> ClosedLoopResult:
     start = time.perf_counter()
-    period = 1.0 / rate_hz
+    plant = _EmulatedAutopilot(run, rate_hz)
+    period = plant.dt  # 1/rate_hz to the microsecond, as the bridge's step
     n = int(math.floor(duration * rate_hz + 1e-9)) + 1
     t = np.arange(n, dtype=np.float64) * period
     zs, xis, us = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 3))
-    z = run.z0.copy()
-    control = ControlPeriod(run.ctrl, run.traj, run.xi0)
-    plant = _BridgePlant(run, period)
+    z = plant.plant.z
+    control = ControlPeriod(run.ctrl, run.traj, run.xi0,
+                            inner_loop=InnerLoop.from_mission(run.mission, run.ctrl.gains, run.ctrl.compiled))
     next_report = progress_every_s
 
     def so_far(count: int) -> ClosedLoopResult:
@@ -290,13 +299,13 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, progress: Prog
 
     for k in range(n):
         try:
-            step = control(float(t[k]), z, period)
+            step = control(float(t[k]), z, period, attitude=plant.attitude)
         except OutOfDomain as exc:
             raise ControllerDomainError(exc.reason, exc.t, so_far(k)) from None
         zs[k], xis[k], us[k] = z, step.xi, step.u
         if k + 1 < n:
             try:
-                z = plant(float(t[k]), step.u)
+                z = plant(float(t[k]), step.demand)
             except PlantError as exc:
                 raise ControllerDomainError(f"the state diverged: {exc}", float(t[k + 1]), so_far(k + 1)) from None
             if plant.plant.slack_time_s > run.mission.sim.max_slack_s:
@@ -309,23 +318,74 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, progress: Prog
     return so_far(n)
 
 
-class _BridgePlant:
-    """The SITL bridge's plant, stepped as the bridge steps it (force and winds held over the period); it keeps
-    the true tension and slack state of every sample (the first: taut at the initial state)."""
+class _EmulatedAutopilot:
+    """The SITL bridge's emulated autopilot (vehicle, plant and winds), sans-IO, as ``fly`` flies it.
 
-    def __init__(self, run: _Run, period: float) -> None:
-        self.run, self.period = run, period
-        self.plant = Plant(scenario.plant_params(run.mission))
-        z0 = run.z0
-        self.plant.reset(z0[0:3], z0[3:6], z0[6:9], z0[9:12])
+    The autopilot's step is the period (``autopilot.telemetry_hz`` set to the rate; the bridge rounds it to a
+    whole microsecond). The flight starts as the app starts it: a setpoint stream, arm, OFFBOARD, then the step of
+    t = 0, which has no physics. Each call then sends the force held over the next period in the mission's
+    output mode (packed by a codec with the app's ids and parsed as the bridge parses a datagram) and takes one
+    step; the true state is read back from the autopilot's plant (its telemetry streams are switched off with
+    SET_MESSAGE_INTERVAL: they would only be dropped). It keeps the
+    true tension and slack state of every sample (the first: taut at the initial state).
+    """
+
+    def __init__(self, run: _Run, rate_hz: float) -> None:
+        m = run.mission
+        m = dataclasses.replace(m, autopilot=dataclasses.replace(m.autopilot, telemetry_hz=rate_hz))
+        self.run, self.autopilot = run, scenario.autopilot(m)
+        self.output = output_mode(m)
+        self.target = (m.autopilot.system_id, m.autopilot.component_id)
+        self.codec, self.parser = Codec(m.link.system_id, m.link.component_id), Codec(255, 0)
         self.slack: list[bool] = [False]
         self.tension_n: list[float] = [math.nan]
+        self._start()
 
-    def __call__(self, t: float, u: Array) -> Array:
-        self.plant.step(self.period, u, *self.run.wind.forces(t))
-        self.slack.append(bool(self.plant.slack))
-        self.tension_n.append(float(self.plant.tension_n))
-        return self.plant.z.copy()
+    @property
+    def attitude(self) -> Array:
+        """The vehicle's attitude (FRD -> NED quaternion), as its telemetry reports it to the app."""
+        return self.autopilot.vehicle.q
+
+    @property
+    def plant(self) -> Plant:
+        return self.autopilot.plant
+
+    @property
+    def dt(self) -> float:
+        return self.autopilot.dt
+
+    def _send(self, msg: mavlink.MAVLink_message) -> None:
+        for parsed in parse_datagram(self.parser, self.codec.frame(msg)).messages:
+            self.autopilot.handle(parsed)
+
+    def _start(self) -> None:
+        ap, hover = self.autopilot, np.array([0.0, 0.0, (self.run.plant.M + self.run.plant.m) * self.run.plant.g])
+        streams = [(self.target[1], msg_id) for msg_id in VEHICLE_STREAMS]
+        streams += [(self.run.mission.autopilot.load_component_id, msg_id) for msg_id in LOAD_STREAMS]
+        for component, msg_id in streams:  # no telemetry: the state is read from the plant
+            self._send(mavlink.MAVLink_command_long_message(self.target[0], component,
+                                                            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, -1,
+                                                            0, 0, 0, 0, 0))
+        for _ in range(2):  # the stream OFFBOARD needs (>= 2 Hz), as the app's before arming
+            self._send(self.output.setpoint(hover, ap.boot_ms, self.target)[0])
+        self._send(mavlink.MAVLink_command_long_message(*self.target, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0,
+                                                        0, 0, 0, 0, 0))
+        self._send(mavlink.MAVLink_command_long_message(*self.target, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                                        mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *MODE_OFFBOARD,
+                                                        0, 0, 0, 0))
+        ap.tick()  # the step of t = 0: the physics starts after it
+        if not (ap.armed and ap.mode == MODE_OFFBOARD and ap.flying and ap.time_s == 0.0):
+            raise RuntimeError(f"the emulated autopilot did not start the flight (mode {ap.mode_name}, "
+                               f"armed {ap.armed})")
+        ap.drain()
+
+    def __call__(self, t: float, u: Array | Demand) -> Array:
+        ap = self.autopilot
+        self._send(self.output.setpoint(u, ap.boot_ms, self.target)[0])
+        ap.tick()
+        self.slack.append(bool(ap.plant.slack))
+        self.tension_n.append(float(ap.plant.tension_n))
+        return ap.plant.z
 
     def truth(self, result: ClosedLoopResult) -> ClosedLoopResult:
         """The result with the plant's slack flags, and zero tension where the cable was slack (elsewhere (5)

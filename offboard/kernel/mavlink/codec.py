@@ -7,7 +7,9 @@ of CRC_EXTRA, so the checksum seed stays 49), and :class:`Codec` decodes it back
 
 from __future__ import annotations
 
+import hashlib
 import struct
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -62,6 +64,15 @@ def _extension_bytes(msg: mavlink.MAVLink_message, offset: int, size: int) -> by
 
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
+_SIGNATURE_HEAD = struct.Struct("<BQ")   # link id, then the 48-bit timestamp (the first 7 bytes are sent)
+SIGNATURE_LEN = 13                       # link id (1), timestamp (6), signature (6)
+SIGNATURE_REFUSED = "Invalid signature"  # pymavlink's reason for a frame a keyed receiver refuses
+KEY_BYTES = 32
+
+
+def _refuse_unsigned(mav: mavlink.MAVLink, msg_id: int) -> bool:
+    """pymavlink's allow_unsigned_callback of a keyed codec: nothing unsigned is accepted (and each is counted)."""
+    return False
 
 
 class Codec(mavlink.MAVLink):
@@ -69,6 +80,10 @@ class Codec(mavlink.MAVLink):
 
     :meth:`frame` packs a message and advances the sequence number (pymavlink's ``pack`` alone does not);
     :meth:`fast_frame` builds the same bytes from the payload values, without a message object.
+
+    MAVLink 2 signing (:meth:`enable_signing`): every frame sent is signed (both paths), and a received frame
+    without a valid signature (unsigned, MAVLink 1, another key, or replayed: a timestamp that does not increase
+    on its stream) is refused; :func:`parse_datagram` counts those apart from unparsable frames.
     """
 
     seq: int  # set by pymavlink's MAVLink.__init__; declared here because this class advances it
@@ -77,6 +92,45 @@ class Codec(mavlink.MAVLink):
         super().__init__(None, srcSystem=system_id, srcComponent=component_id)
         self.robust_parsing = True
 
+    def enable_signing(self, secret_key: bytes, link_id: int = 0, timestamp: int | None = None) -> None:
+        """Sign what is sent and accept only what is signed with secret_key (32 bytes). The timestamp starts at
+        the wall clock (MAVLink's: 10 us units since 2015-01-01), as the signing protocol asks."""
+        if len(secret_key) != KEY_BYTES:
+            raise LinkError(f"a MAVLink 2 signing key has {KEY_BYTES} bytes, got {len(secret_key)}")
+        signing = self.signing
+        signing.secret_key, signing.link_id, signing.sign_outgoing = bytes(secret_key), link_id, True
+        signing.timestamp = signing_timestamp() if timestamp is None else timestamp
+        signing.allow_unsigned_callback = _refuse_unsigned
+
+    @property
+    def signed(self) -> bool:
+        """Whether this codec signs what it sends (and refuses what is not signed)."""
+        return bool(self.signing.sign_outgoing)
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """pymavlink's check with the signature verified first: pymavlink moves the stream's timestamp before it
+        compares signatures, so one frame signed with another key and a far timestamp would block the stream."""
+        key = self.signing.secret_key
+        if key is None or hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        return bool(super().check_signature(msgbuf, srcSystem, srcComponent))
+
+    def _sign(self, unsigned: bytes) -> bytes:
+        """The frame (header flagged as signed, CRC computed with that flag) followed by its signature block."""
+        signing = self.signing
+        assert signing.secret_key is not None, "enable_signing() first"
+        block = unsigned + _SIGNATURE_HEAD.pack(signing.link_id, signing.timestamp)[:7]
+        signing.timestamp += 1
+        return block + hashlib.sha256(signing.secret_key + block).digest()[:6]
+
+    def resign(self, frame: bytes) -> bytes:
+        """A frame this codec signed, with a fresh signature (the next timestamp), for a re-send: a receiver
+        refuses a signed frame it has already seen. Unsigned frames come back as they are."""
+        if not self.signed or len(frame) < 12 + SIGNATURE_LEN or frame[0] != mavlink.PROTOCOL_MARKER_V2 \
+                or not frame[2] & mavlink.MAVLINK_IFLAG_SIGNED:
+            return frame
+        return self._sign(frame[:-SIGNATURE_LEN])
+
     def frame(self, msg: mavlink.MAVLink_message) -> bytes:
         """The frame of msg from this codec's (system, component), with the next sequence number."""
         data = msg.pack(self)
@@ -84,21 +138,22 @@ class Codec(mavlink.MAVLink):
         return data
 
     def fast_frame(self, msg_type: type[mavlink.MAVLink_message], *values: float) -> bytes:
-        """An unsigned MAVLink 2 frame of msg_type from its payload values in wire order, arrays flattened.
+        """A MAVLink 2 frame of msg_type from its payload values in wire order, arrays flattened.
 
         Byte for byte what ``frame(msg_type(...))`` gives (trailing zeros of the payload stripped, CRC_EXTRA
-        appended to the checksum), for the bridge's telemetry, which is packed several times a step.
+        appended to the checksum; signed when signing is on), for the bridge's telemetry, which is packed several
+        times a step.
         """
-        if self.signing.sign_outgoing:
-            raise LinkError("fast_frame does not sign; use frame()")
+        signed = self.signed
         payload = msg_type.unpacker.pack(*values).rstrip(b"\x00") or b"\x00"
         msg_id = msg_type.id
-        header = _HEADER_V2.pack(253, len(payload), 0, 0, self.seq, self.srcSystem, self.srcComponent,
-                                 msg_id & 0xFFFF, msg_id >> 16)
+        header = _HEADER_V2.pack(253, len(payload), mavlink.MAVLINK_IFLAG_SIGNED if signed else 0, 0, self.seq,
+                                 self.srcSystem, self.srcComponent, msg_id & 0xFFFF, msg_id >> 16)
         self.seq = (self.seq + 1) % 256
         crc = mavlink.x25crc(header[1:] + payload)
         crc.accumulate(bytes((msg_type.crc_extra,)))
-        return header + payload + _CRC.pack(crc.crc)
+        frame = header + payload + _CRC.pack(crc.crc)
+        return self._sign(frame) if signed else frame
 
     def decode(self, msgbuf: bytearray) -> mavlink.MAVLink_message:
         msg = super().decode(msgbuf)
@@ -112,12 +167,22 @@ class Codec(mavlink.MAVLink):
         return msg
 
 
+def signing_timestamp() -> int:
+    """Now on MAVLink 2 signing's clock: units of 10 us since 2015-01-01T00:00:00Z."""
+    return max(0, int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+SIGNING_EPOCH_UNIX_S = 1_420_070_400
+
+
 @dataclass
 class FeedCounts:
-    """What one datagram held: messages parsed and frames dropped as unparsable or truncated."""
+    """What one datagram held: messages parsed, frames dropped as unparsable or truncated, and frames a keyed
+    receiver refused for their signature (unsigned, another key, replayed)."""
 
     messages: list[mavlink.MAVLink_message]
     drops: int
+    unauthenticated: int = 0
 
 
 def parse_datagram(codec: Codec, data: bytes, *, stream: bool = False) -> FeedCounts:
@@ -132,8 +197,10 @@ def parse_datagram(codec: Codec, data: bytes, *, stream: bool = False) -> FeedCo
         codec.buf, codec.buf_index = bytearray(), 0
         return FeedCounts([], 1)
     messages = [msg for msg in parsed if msg.get_type() != "BAD_DATA"]
-    drops = len(parsed) - len(messages)
+    unauthenticated = sum(1 for msg in parsed if msg.get_type() == "BAD_DATA"
+                          and getattr(msg, "reason", "") == SIGNATURE_REFUSED)
+    drops = len(parsed) - len(messages) - unauthenticated
     if not stream and codec.buf_len() > 0:
         drops += 1
         codec.buf, codec.buf_index = bytearray(), 0
-    return FeedCounts(messages, drops)
+    return FeedCounts(messages, drops, unauthenticated)

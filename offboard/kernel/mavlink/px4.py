@@ -23,6 +23,8 @@ ATTITUDE_THRUST_BODY_MASK = (
     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
     | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
 )  # 39
+# Attitude, body rates and collective thrust all used (no ignore bit, no THRUST_BODY_SET): the "attitude" output.
+ATTITUDE_RATES_THRUST_MASK = 0
 POSITION_IGNORE = 1 | 2 | 4
 VELOCITY_IGNORE = 8 | 16 | 32
 ACCEL_IGNORE = 64 | 128 | 256

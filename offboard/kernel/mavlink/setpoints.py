@@ -7,6 +7,17 @@ wire, both ways (the app sends, the bridge receives), always through :mod:`offbo
 * ``acceleration`` (conventional multirotor with its own attitude loop): SET_POSITION_TARGET_LOCAL_NED in
   MAV_FRAME_LOCAL_NED with type mask 3135 (only afx, afy, afz used). The autopilot's mapping is taken as
   F = accel_mass_kg (a_sp - g), g = (0, 0, 9.81) NED, so the app sends a_sp = F_ned / accel_mass_kg + g.
+* ``attitude`` (a multirotor whose force direction is its attitude): SET_ATTITUDE_TARGET, type mask 0 (attitude,
+  body rates and collective thrust all used): the attitude :func:`tilt_attitude` whose body -z axis lies along the
+  commanded force at heading ``vehicle.yaw_deg``, the collective thrust = ||force|| / F_max clipped to 0..1, with
+  F_max the controller's belief of the vehicle's largest collective thrust
+  (:attr:`offboard.kernel.inner_loop.InnerLoopBelief.max_collective_thrust_n`), and the body rates (FRD) that
+  attitude turns at along the force's rate u_dot (:func:`tilt_body_rates`): a feed-forward. PX4 reads only
+  the yaw rate beside an attitude (as its yaw-rate feed-forward) and ignores roll and pitch rates; the
+  compensation of the inner loop's lag therefore lives in the attitude itself (docs/inner_loop.md).
+
+Every mode sends the *commanded* force of a :class:`Demand`: the law's u of (82), or u through the inverse of
+the inner loop (step 7 of docs/inner_loop.md) when the controller compensates for it.
 
 An output mode (:func:`output_mode`) is the one object that turns a force into the mission's setpoint and says
 what it sent; nothing else switches on ``vehicle.output``.
@@ -22,7 +33,7 @@ from typing import Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.kernel import frames
+from offboard.kernel import frames, inner_loop
 from offboard.kernel.frames import Array
 from offboard.kernel.mavlink import px4
 from offboard.kernel.mavlink.codec import SetAttitudeTargetThrustBody
@@ -62,6 +73,89 @@ def acceleration_ned_to_force(accel_ned_m_s2: Array, accel_mass_kg: float) -> Ar
     return accel_mass_kg * (np.asarray(accel_ned_m_s2, dtype=float) - GRAVITY_NED)
 
 
+def matrix_to_quaternion(rotation: Array) -> Array:
+    """The unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method, the stable branch)."""
+    R = np.asarray(rotation, dtype=float)
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    quat = np.array(q)
+    return quat / np.linalg.norm(quat) * (1.0 if quat[0] >= 0 else -1.0)
+
+
+def _tilt_axes(force_ned_n: Array, yaw_ned_rad: float) -> tuple[Array, Array, Array, float, float, bool]:
+    """(x_b, y_b, z_b, ||F||, ||z_b x h||, regular) of the tilt attitude (see :func:`tilt_matrix`)."""
+    force = np.asarray(force_ned_n, dtype=float)
+    norm = float(np.linalg.norm(force))
+    z_b = -force / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
+    heading = np.array([math.cos(yaw_ned_rad), math.sin(yaw_ned_rad), 0.0])
+    y_b = np.cross(z_b, heading)
+    size = float(np.linalg.norm(y_b))
+    regular = size >= 1e-9 and norm > 1e-9
+    if size < 1e-9:  # thrust horizontal along the heading: any roll will do
+        y_b, size = np.array([-math.sin(yaw_ned_rad), math.cos(yaw_ned_rad), 0.0]), 1.0
+    y_b = y_b / size
+    return np.cross(y_b, z_b), y_b, z_b, norm, size, regular
+
+
+def tilt_matrix(force_ned_n: Array, yaw_ned_rad: float) -> Array:
+    """The rotation (body FRD -> NED, columns x_b, y_b, z_b) whose body -z axis points along the force, at heading
+    yaw (NED, clockwise from North): z_b = -F/||F||, y_b = z_b x h / ||z_b x h|| with h = (cos yaw, sin yaw, 0),
+    x_b = y_b x z_b. The same construction as the bridge's multirotor attitude (a test checks they agree); a
+    zero force is level."""
+    x_b, y_b, z_b, *_ = _tilt_axes(force_ned_n, yaw_ned_rad)
+    return np.column_stack([x_b, y_b, z_b])
+
+
+def tilt_attitude(force_ned_n: Array, yaw_ned_rad: float) -> Array:
+    """:func:`tilt_matrix` as MAVLink's quaternion (w, x, y, z), w >= 0."""
+    return matrix_to_quaternion(tilt_matrix(force_ned_n, yaw_ned_rad))
+
+
+def tilt_body_rates(force_ned_n: Array, force_rate_ned_n_s: Array, yaw_ned_rad: float) -> Array:
+    """The body rates (FRD, rad/s) at which :func:`tilt_attitude` turns while the force moves at force_rate.
+
+    With R = [x_b y_b z_b] and R_dot = R S(omega): omega = (<y_b_dot, z_b>, <z_b_dot, x_b>, <x_b_dot, y_b>), where
+    z_b_dot = -Pi(z_b) F_dot / ||F||, y_b_dot = Pi(y_b) (z_b_dot x h) / ||z_b x h||, x_b_dot = y_b_dot x z_b +
+    y_b x z_b_dot (the exact derivative of the construction; zero where it is singular).
+    """
+    x_b, y_b, z_b, norm, size, regular = _tilt_axes(force_ned_n, yaw_ned_rad)
+    if not regular:
+        return np.zeros(3)
+    f_dot = np.asarray(force_rate_ned_n_s, dtype=float)
+    heading = np.array([math.cos(yaw_ned_rad), math.sin(yaw_ned_rad), 0.0])
+    z_dot = -(f_dot - (f_dot @ z_b) * z_b) / norm
+    a_dot = np.cross(z_dot, heading)
+    y_dot = (a_dot - (a_dot @ y_b) * y_b) / size
+    x_dot = np.cross(y_dot, z_b) + np.cross(y_b, z_dot)
+    return np.array([y_dot @ z_b, z_dot @ x_b, x_dot @ y_b])
+
+
+def attitude_setpoint(force_enu_n: Array, force_rate_enu_n_s: Array, command_enu_n: Array, yaw_deg: float,
+                      max_collective_thrust_n: float, time_boot_ms: int, target_system: int,
+                      target_component: int) -> mavlink.MAVLink_set_attitude_target_message:
+    """SET_ATTITUDE_TARGET (mask 0): the tilt attitude of the commanded force, its collective thrust normalised
+    by max_collective_thrust_n (clipped to 0..1), and the body rates of the attitude of u along u_dot."""
+    yaw_ned = frames.yaw_enu_to_ned(math.radians(yaw_deg))
+    command_ned = frames.enu_to_ned(command_enu_n)
+    q = tilt_attitude(command_ned, yaw_ned)
+    rates = tilt_body_rates(frames.enu_to_ned(force_enu_n), frames.enu_to_ned(force_rate_enu_n_s), yaw_ned)
+    thrust = min(1.0, max(0.0, float(np.linalg.norm(command_ned)) / max_collective_thrust_n))
+    return mavlink.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, px4.ATTITUDE_RATES_THRUST_MASK,
+        [float(v) for v in q], float(rates[0]), float(rates[1]), float(rates[2]), thrust)
+
+
 def thrust_body_setpoint(force_enu_n: Array, yaw_deg: float, max_thrust_n: Sequence[float], time_boot_ms: int,
                          target_system: int, target_component: int) -> SetAttitudeTargetThrustBody:
     """SET_ATTITUDE_TARGET (mask 39) carrying the force as a level attitude and thrust_body (clipped to -1..1)."""
@@ -90,14 +184,37 @@ class Sent:
     thrust_body_frd: Array | None
 
 
+@dataclass(frozen=True)
+class Demand:
+    """What one control period asks of the vehicle (ENU, SI): ``force_enu_n`` the force u of (82) it should deliver,
+    ``rate_enu_n_s`` u's rate along the closed loop (N/s; zero for a held force), ``command_enu_n`` the force to
+    command: u itself, or u through the inverse of the inner loop (step 7, docs/inner_loop.md)."""
+
+    force_enu_n: Array
+    rate_enu_n_s: Array
+    command_enu_n: Array
+
+    @classmethod
+    def held(cls, force_enu_n: Array) -> Demand:
+        """A force held as it is: no rate, commanded unchanged."""
+        force = np.asarray(force_enu_n, dtype=float)
+        return cls(force, np.zeros(3), force)
+
+
+def as_demand(demand: Array | Demand) -> Demand:
+    """A Demand as it is; a bare force as :meth:`Demand.held`."""
+    return demand if isinstance(demand, Demand) else Demand.held(demand)
+
+
 class OutputMode(Protocol):
-    """How the force reaches the autopilot: ``setpoint(force_enu_n, time_boot_ms, target) -> (message, sent)``."""
+    """How the force reaches the autopilot: ``setpoint(demand, time_boot_ms, target) -> (message, sent)``, the
+    demand a :class:`Demand` or a bare force (held, commanded as it is)."""
 
     @property
     def name(self) -> str:  # read-only, as the frozen dataclasses below have it
         ...
 
-    def setpoint(self, force_enu_n: Array, time_boot_ms: int,
+    def setpoint(self, demand: Array | Demand, time_boot_ms: int,
                  target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]: ...
 
 
@@ -109,8 +226,9 @@ class ThrustBodyOutput:
     max_thrust_n: tuple[float, float, float]
     name: str = "thrust_body"
 
-    def setpoint(self, force_enu_n: Array, time_boot_ms: int,
+    def setpoint(self, demand: Array | Demand, time_boot_ms: int,
                  target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]:
+        force_enu_n = as_demand(demand).command_enu_n
         msg = thrust_body_setpoint(force_enu_n, self.yaw_deg, self.max_thrust_n, time_boot_ms, *target)
         return msg, Sent(frames.enu_to_ned(force_enu_n), np.asarray(msg.thrust_body, dtype=float))
 
@@ -122,14 +240,33 @@ class AccelerationOutput:
     accel_mass_kg: float
     name: str = "acceleration"
 
-    def setpoint(self, force_enu_n: Array, time_boot_ms: int,
+    def setpoint(self, demand: Array | Demand, time_boot_ms: int,
                  target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]:
-        msg = acceleration_setpoint(force_enu_n, self.accel_mass_kg, time_boot_ms, *target)
+        msg = acceleration_setpoint(as_demand(demand).command_enu_n, self.accel_mass_kg, time_boot_ms, *target)
         return msg, Sent(np.array([msg.afx, msg.afy, msg.afz]), None)
+
+
+@dataclass(frozen=True)
+class AttitudeOutput:
+    """SET_ATTITUDE_TARGET (mask 0): the tilt attitude of the commanded force at ``yaw_deg``, its collective thrust
+    normalised by ``max_collective_thrust_n``, the body rates of u's attitude along u_dot (feed-forward)."""
+
+    yaw_deg: float
+    max_collective_thrust_n: float
+    name: str = "attitude"
+
+    def setpoint(self, demand: Array | Demand, time_boot_ms: int,
+                 target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]:
+        d = as_demand(demand)
+        msg = attitude_setpoint(d.force_enu_n, d.rate_enu_n_s, d.command_enu_n, self.yaw_deg,
+                                self.max_collective_thrust_n, time_boot_ms, *target)
+        return msg, Sent(frames.enu_to_ned(d.command_enu_n), None)
 
 
 def output_mode(m: Mission) -> OutputMode:
     """The output mode a mission's ``vehicle.output`` names."""
     if m.vehicle.output == "thrust_body":
         return ThrustBodyOutput(m.vehicle.yaw_deg, tuple(m.vehicle.max_thrust_n))  # type: ignore[arg-type]
+    if m.vehicle.output == "attitude":
+        return AttitudeOutput(m.vehicle.yaw_deg, inner_loop.belief(m).max_collective_thrust_n)
     return AccelerationOutput(m.autopilot.accel_mass_kg)

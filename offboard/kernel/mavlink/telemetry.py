@@ -1,5 +1,9 @@
 """Telemetry decoders: MAVLink messages to events in the paper's frame (ENU, SI), the body chosen by the
-sender's ids, never by content."""
+sender's ids, never by content.
+
+A state message whose attitude is not a rotation (a quaternion that is not finite or whose norm is off 1 by more
+than QUATERNION_NORM_TOLERANCE: zero, NaN, garbage) is never turned into a state: the decoder returns an
+:class:`Implausible` event naming it, and the app treats it as a failsafe (nothing is replaced by identity)."""
 
 from __future__ import annotations
 
@@ -12,6 +16,9 @@ from offboard.kernel import frames
 from offboard.kernel.frames import Array
 from offboard.kernel.mavlink import px4
 from offboard.kernel.model import GRAVITY_M_S2
+
+# MAVLink carries unit quaternions in float32 (rounding ~1e-7); an estimator's own drift stays far below this.
+QUATERNION_NORM_TOLERANCE = 1e-2
 
 
 @dataclass(frozen=True)
@@ -96,7 +103,26 @@ class Timesync:
     ts1: int
 
 
-Event = Odometry | Attitude | Cable | Heartbeat | CommandAck | StatusText | Timesync
+@dataclass(frozen=True)
+class Implausible:
+    """A state message of ``body`` ("vehicle" or "load") stamped ``time_boot_ms`` that cannot be a state, and why."""
+
+    body: str
+    time_boot_ms: int
+    reason: str
+
+
+Event = Odometry | Attitude | Cable | Heartbeat | CommandAck | StatusText | Timesync | Implausible
+
+
+def quaternion_fault(q: Array) -> str | None:
+    """Why q (w, x, y, z) is not an attitude: not finite, or its norm off 1 beyond QUATERNION_NORM_TOLERANCE."""
+    if not np.all(np.isfinite(q)):
+        return f"quaternion {np.round(q, 6).tolist()} is not finite"
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        return f"quaternion norm {norm:.6g} is not 1 (not a rotation)"
+    return None
 
 
 def _velocity_ned(msg: mavlink.MAVLink_odometry_message, q: Array) -> Array:
@@ -143,7 +169,8 @@ class Decoder:
             return None
         if kind == "ODOMETRY":
             q = np.array(msg.q, dtype=float)
-            q = q if np.all(np.isfinite(q)) and np.linalg.norm(q) > 0 else np.array([1.0, 0.0, 0.0, 0.0])
+            if fault := quaternion_fault(q):
+                return Implausible(body, msg.time_usec // 1000, f"{body} ODOMETRY: {fault}")
             state = frames.BodyState.from_ned(np.array([msg.x, msg.y, msg.z], dtype=float), _velocity_ned(msg, q))
             return Odometry(body, msg.time_usec * 1e-6, msg.time_usec // 1000, state, q)
         if kind == "LOCAL_POSITION_NED" and body == "vehicle":
@@ -151,8 +178,10 @@ class Decoder:
                                               np.array([msg.vx, msg.vy, msg.vz], dtype=float))
             return Odometry(body, msg.time_boot_ms * 1e-3, msg.time_boot_ms, state, None)
         if kind == "ATTITUDE_QUATERNION" and body == "vehicle":
-            return Attitude(msg.time_boot_ms * 1e-3, msg.time_boot_ms,
-                            np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float))
+            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+            if fault := quaternion_fault(q):
+                return Implausible(body, msg.time_boot_ms, f"vehicle ATTITUDE_QUATERNION: {fault}")
+            return Attitude(msg.time_boot_ms * 1e-3, msg.time_boot_ms, q)
         if kind == "WINCH_STATUS":
             return Cable(msg.time_usec * 1e-6, float(msg.line_length), float(msg.tension) * GRAVITY_M_S2)
         return None

@@ -1,0 +1,397 @@
+"""Step 7: the law's force through the vehicle's inner loop (docs/inner_loop.md).
+
+The law u_cl of (82) is designed for a force that appears at once (footnote 1 of the paper). A multirotor
+delivers f = s b: the collective thrust s along its body's -z axis b, each lagging its command through the inner
+loop that :mod:`offboard.kernel.inner_loop` describes (the controller's belief: per channel the coefficients of
+1/H(s) ~ 1 + a1 s + a2 s^2 + a3 s^3; tau_a = a1 of the tilt, tau_s = a1 of the thrust). Remark 7.19 asks for
+more backstepping steps through the attitude dynamics; this module takes one such step on the delivered force:
+with e = f - u and a first-order inner loop (tau_a: b turns toward b_c along the great circle at the rate
+angle / tau_a; tau_s: tau_s s_dot = s_c - s),
+
+    V_7 = V_6 + gamma_f / 2 ||e||^2,
+    f_dot = v := u_dot - k_s <e, b> b - k_a Pi(b) e - gamma_f^-1 B(z)^T grad_z V_6,
+    W_7 = W_6 - gamma_f (k_s <e, b>^2 + k_a ||Pi(b) e||^2) <= 0,
+
+where u_dot is the derivative of (82) along the closed loop (exact, by AD: du/dt = du/dt|_z,xi + du/dz z_dot +
+du/dxi xi_dot, z_dot of the model (4) with the controller's belief, the delivered force and the winds),
+B(z) = dz_dot/du of (4)-(5), and (k_a, k_s) the rates at which the force error decays. The command (b_c, s_c)
+that makes the believed first-order inner loop deliver f_dot = v exactly is its inverse (:func:`invert`). With
+gamma_f = inf (the default) the cross term vanishes and e obeys e_dot = -K e: from a matched start the delivered
+force is u at every instant, and the paper's analysis (Theorem 7.20, the taut cable (83)) applies unchanged;
+with the defaults k_a = 1/tau_a, k_s = 1/tau_s the command does not depend on the estimate of the delivered
+force to first order (it reduces to f_c = u + tau u_dot on each channel).
+
+u_dot must be taken along the loop the vehicle flies, with the delivered force in z_dot: along the ideal loop
+(f = u) the force error feeds back through du/dz B with a gain tau ||du/dV|| / M of about 2, and the closed loop
+linearised at hover has an eigenvalue of +4.7 /s (docs/inner_loop.md).
+
+A higher-order belief (a2 or a3 set: PX4's attitude and rate loops, relative degree 3) is inverted by
+feed-forward instead: the command is u's direction turned by a1 b_u' + a2 b_u'' + a3 b_u''' (tangent part) and
+its size ||u|| + a1 s_u' + a2 s_u'' + a3 s_u''', b_u = u / ||u||, s_u = ||u||, their rates exact by AD along the
+closed loop with f = u (:func:`lead_function`; p_* up to its 7th derivative). The loop's own derivatives would
+need the chain's inner states (f, f_dot, f_ddot); this inverse is approximate and has no W_7 (docs/inner_loop.md:
+linearised at hover it is stable where the first-order inverse is not).
+
+The winds in z_dot: the law's estimates do not determine them (Remark 7.14; D_T learns D only along the cable),
+and u is steep in the vehicle's velocity, so z_dot is taken with the winds an :class:`AccelerationObserver`
+fits to the measured accelerations (``controller.acceleration_observer_rate_1_s``; 0: the winds the estimates
+d_T, D_T stand for). The delivered force is estimated from the measured attitude where the caller passes it
+(the direction b) and from the believed thrust response run on the commands sent (s); without an attitude the
+believed tilt response is run too. The vehicle starts level at hover (the bridge's vehicles do, and a
+multirotor waits level for OFFBOARD).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from offboard.control import compiled, law
+from offboard.control.controller import Gains
+from offboard.kernel import frames
+from offboard.kernel import inner_loop as belief_mod
+from offboard.kernel.mavlink.setpoints import Demand
+from offboard.kernel.mission import Mission
+from offboard.kernel.model import E3, Params, dynamics
+
+Array = NDArray[np.float64]
+# The lead turns the commanded direction at most this far from the delivered one (the model's domain: a
+# geodesic first-order response is defined for angles below pi; beyond a right angle no multirotor follows it).
+MAX_LEAD_RAD = math.pi / 4
+JET_ROWS = 8  # p_*, .., p_*^(7): the lead's third rate of u needs them
+
+
+def estimated_winds(xi: Array, belief: Params) -> tuple[Array, Array]:
+    """The winds (w on the load, W on the vehicle) that the estimates d_T, D_T stand for: (11) inverted with the
+    controller's (M, m): w = m d_T, W = M ((M + m)/M D_T + d_T) (as the app's predicted tension (5) does)."""
+    M, m = belief.M, belief.m
+    d_T, D_T = np.asarray(xi[0:3], dtype=float), np.asarray(xi[3:6], dtype=float)
+    return m * d_T, M * ((M + m) / M * D_T + d_T)
+
+
+class AccelerationObserver:
+    """The winds (w, W) of (4) fitted to the bodies' measured accelerations: the estimator u_dot needs.
+
+    The law's own estimates do not determine the winds: d_T learns d only as far as tracking needs it and D_T only
+    along the cable (Remark 7.14, errata 13), and u_cl (82) is steep in the vehicle's velocity (the cable's angular
+    velocity loop (73a)), so z_dot with their winds makes u_dot wrong by several N/s (docs/inner_loop.md). Over
+    each sample interval the mean acceleration of load and vehicle is measured as the change of their velocities,
+    and the winds theta = (w, W) are corrected so that the model's acceleration at the interval's midpoint with
+    the interval's delivered force moves toward it at ``rate_1_s``: theta += min(1, rate dt) G^+ (a_measured -
+    a_model(theta)), G = d a_model / d theta (the model (4) is affine in the winds; G^+ its pseudo-inverse:
+    along the cable only w + W is seen, the rest is left as it is). The fitted acceleration error decays as
+    exp(-rate t); with constant winds the estimate converges where the cable turns.
+    """
+
+    def __init__(self, belief: Params, rate_1_s: float) -> None:
+        self.belief, self.rate = belief, rate_1_s
+        self.theta = np.zeros(6)
+        self._previous: tuple[float, Array] | None = None   # (t, z) of the last sample
+
+    def accelerations(self, z: Array, f: Array, theta: Array) -> Array:
+        """(v_dot, V_dot) of (4) with the controller's belief for the force f and the winds theta = (w, W)."""
+        return dynamics(self.belief, z, f, theta[0:3], theta[3:6])[6:12]
+
+    def update(self, t: float, z: Array, f_interval: Array | None) -> None:
+        """The sample z at t; f_interval the mean delivered force over the interval since the previous sample
+        (None at the first)."""
+        if self._previous is not None and f_interval is not None and self.rate > 0:
+            t0, z0 = self._previous
+            dt = t - t0
+            if dt > 0:
+                mid = 0.5 * (z0 + z)
+                measured = (z[6:12] - z0[6:12]) / dt
+                base = self.accelerations(mid, f_interval, np.zeros(6))
+                g = np.column_stack([self.accelerations(mid, f_interval, unit) - base for unit in np.eye(6)])
+                residual = measured - (base + g @ self.theta)
+                self.theta = self.theta + min(1.0, self.rate * dt) * (np.linalg.pinv(g, rcond=1e-6) @ residual)
+        self._previous = (t, np.array(z, dtype=float))
+
+    @property
+    def winds(self) -> tuple[Array, Array]:
+        return self.theta[0:3].copy(), self.theta[3:6].copy()
+
+
+def model_field(z: ca.SX, u: ca.SX, w: ca.SX, W: ca.SX, prm: ca.SX) -> ca.SX:
+    """The vector field (4) with the tension (5) (errata 9 layout) and the controller's (M, m, l, g): z_dot for the
+    vehicle's force u and the winds (w, W), N. The same equations as offboard.kernel.model.dynamics (tested)."""
+    p = law.SymbolicParams(prm)
+    M, m, l, g = p.M, p.m, p.l, p.g
+    r, dv = z[3:6] - z[0:3], z[9:12] - z[6:9]
+    n = r / l
+    T = ca.dot((m * u + m * W - M * w) / (m + M), n) + m * M * ca.sumsqr(dv) / ((m + M) * l)
+    e3 = ca.DM([0.0, 0.0, 1.0])
+    return ca.vertcat(z[6:9], z[9:12], T / m * n - g * e3 + w / m, u / M - T / M * n - g * e3 + W / M)
+
+
+def v6_of_state(z: ca.SX, xi: ca.SX, jet: ca.SX, d: ca.SX, D: ca.SX, prm: ca.SX) -> ca.SX:
+    """V_6 of (80) at x6 = f_{6,t}(z, xi) of (81) for the disturbances (d, D); jet = (p_*, .., p_*'''') (15)."""
+    s = law.build()
+    args = {**law.canonical_from_physical(z, jet, prm), "d_T": xi[0:3], "D_T": xi[3:6], "d_tau": xi[6:9],
+            "D_tau": xi[9:12]}
+    inner = ca.Function("v6_inner", [s.x[b] for b in law.X6_BLOCKS] + [s.d, s.D, s.prm], [s.V[6]])
+    return inner(*(args[b] for b in law.X6_BLOCKS), d, D, prm)
+
+
+def _symbols() -> tuple[ca.SX, ...]:
+    return (ca.SX.sym("z", 12), ca.SX.sym("xi", 12), ca.SX.sym("jet", 3 * JET_ROWS),
+            ca.SX.sym("prm", len(law.PARAM_NAMES)), ca.SX.sym("w", 3), ca.SX.sym("W", 3))
+
+
+@lru_cache(maxsize=1)
+def rate_function() -> ca.Function:
+    """(z[12], xi[12], jet[24], prm, f[3], w[3], W[3]) -> (u_dot[3], cross[3]): the derivative of u_cl (82) along
+    the closed loop with the delivered force f and the winds (w, W) (z_dot of (4) with the controller's belief,
+    xi_dot of the law, the jet (p_*, .., p_*^(7); rows 0..5 used) advancing in time), and B(z)^T grad_z V_6 with
+    B = dz_dot/du.
+
+    grad_z V_6 does not depend on the true (d, D): they enter V_6 only through the estimators' error terms
+    ||d - d_T||^2 etc., which are free of z (V_3, V_4, V_6 of (56), (66), (80)); zeros are passed for them.
+    """
+    z, xi, jet, prm, w, W = _symbols()
+    f = ca.SX.sym("f", 3)
+    u, xi_dot = law.law_function()(z, xi, jet[0:15], prm)
+    z_dot = model_field(z, f, w, W, prm)
+    u_dot = ca.jtimes(u, ca.vertcat(z, xi, jet[0:15]), ca.vertcat(z_dot, xi_dot, jet[3:18]))
+    v6 = v6_of_state(z, xi, jet[0:15], ca.SX.zeros(3), ca.SX.zeros(3), prm)
+    cross = ca.mtimes(ca.jacobian(z_dot, f).T, ca.gradient(v6, z))
+    return ca.Function("u_rate", [z, xi, jet, prm, f, w, W], [u_dot, cross],
+                       ["z", "xi", "jet", "prm", "f", "w", "W"], ["u_dot", "cross"])
+
+
+@lru_cache(maxsize=1)
+def lead_function() -> ca.Function:
+    """(z, xi, jet[24], prm, w, W) -> (b_ddot[3], b_dddot[3], s_ddot, s_dddot): the second and third rates of
+    u's direction b_u = u/||u|| and size s_u = ||u|| along the closed loop with f = u (Lie derivatives of the
+    closed-loop field (4), xi_dot, with the jet advancing: p_* up to its 7th derivative), exact by AD."""
+    z, xi, jet, prm, w, W = _symbols()
+    u, xi_dot = law.law_function()(z, xi, jet[0:15], prm)
+    state = ca.vertcat(z, xi, jet[0:21])
+    rate = ca.vertcat(model_field(z, u, w, W, prm), xi_dot, jet[3:24])
+
+    def lie(e: ca.SX) -> ca.SX:
+        return ca.jtimes(e, state, rate)
+
+    s = ca.norm_2(u)
+    b = u / s
+    b2, s2 = lie(lie(b)), lie(lie(s))
+    return ca.Function("u_lead", [z, xi, jet, prm, w, W], [b2, lie(b2), s2, lie(s2)],
+                       ["z", "xi", "jet", "prm", "w", "W"], ["b_ddot", "b_dddot", "s_ddot", "s_dddot"])
+
+
+@dataclass(frozen=True)
+class Step7:
+    """Step 7's constants: the inner loop's coefficients per channel (a1 = tau: 0 is a channel that follows its
+    command at once), the decay rates of the force error (1/s) and 1/gamma_f (0: no cross term)."""
+
+    tilt: tuple[float, float, float]
+    thrust: tuple[float, float, float]
+    k_a: float
+    k_s: float
+    inv_gamma_f: float
+
+    @property
+    def tau_a(self) -> float:
+        return self.tilt[0]
+
+    @property
+    def tau_s(self) -> float:
+        return self.thrust[0]
+
+    @property
+    def higher_order(self) -> bool:
+        return any(c != 0.0 for c in (*self.tilt[1:], *self.thrust[1:]))
+
+    @classmethod
+    def from_mission(cls, m: Mission) -> Step7:
+        b = belief_mod.belief(m)
+        c = m.controller
+        tau_a, tau_s = b.attitude_time_constant_s, b.thrust_time_constant_s
+        k_a = c.k_f if c.k_f is not None else (1.0 / tau_a if tau_a > 0 else 0.0)
+        k_s = c.k_f if c.k_f is not None else (1.0 / tau_s if tau_s > 0 else 0.0)
+        return cls(b.tilt_inverse_s, b.thrust_inverse_s, k_a, k_s, 0.0 if math.isinf(c.gamma_f) else 1.0 / c.gamma_f)
+
+
+@dataclass(frozen=True)
+class Lead:
+    """u's second and third rates along the closed loop, per channel (see :func:`lead_function`)."""
+
+    b_ddot: Array
+    b_dddot: Array
+    s_ddot: float
+    s_dddot: float
+
+
+@dataclass(frozen=True)
+class Inverse:
+    """What :func:`invert` found: the delivered force's direction b and thrust s it started from, the wanted
+    rate v of the delivered force (N/s), the commanded direction b_c and thrust s_c (N), all ENU."""
+
+    b: Array
+    s: float
+    v: Array
+    b_c: Array
+    s_c: float
+
+    @property
+    def command(self) -> Array:
+        """The commanded force s_c b_c, N."""
+        return self.s_c * self.b_c
+
+
+def delivered_parts(u: Array, b_hat: Array, s_hat: float, step: Step7) -> tuple[Array, float]:
+    """(b, s) of the delivered force as step 7 sees it: a channel with a zero time constant is not a state but set
+    by the command, so b = u / ||u|| when tau_a = 0 and s = <u, b> (u's part along the vehicle's axis) when
+    tau_s = 0."""
+    size = float(np.linalg.norm(u))
+    b = np.asarray(b_hat, dtype=float) if step.tau_a > 0 else np.asarray(u, dtype=float) / size
+    s = float(s_hat) if step.tau_s > 0 else max(float(u @ b), 1e-9 * size)
+    return b, s
+
+
+def invert(u: Array, u_dot: Array, cross: Array, b_hat: Array, s_hat: float, step: Step7,
+           lead: Lead | None = None) -> Inverse:
+    """The command that makes the believed first-order inner loop deliver f_dot = v (module docstring): the
+    direction turned from b toward Pi(b) v by the angle tau_a ||Pi(b) v|| / s (at most :data:`MAX_LEAD_RAD`), the
+    thrust s_c = s + tau_s <v, b>; a channel with a zero time constant is commanded u's own value. ``lead`` adds
+    the higher-order terms: a2 b_u'' + a3 b_u''' to the turn (tangent part), a2 s_u'' + a3 s_u''' to the thrust."""
+    b, s = delivered_parts(u, b_hat, s_hat, step)
+    e = s * b - u
+    e_r = float(e @ b)
+    v = np.asarray(u_dot, dtype=float) - step.k_s * e_r * b - step.k_a * (e - e_r * b) \
+        - step.inv_gamma_f * np.asarray(cross, dtype=float)
+    turn = step.tau_a * (v - float(v @ b) * b) / s if step.tau_a > 0 else np.zeros(3)
+    s_c = s + step.tau_s * float(v @ b) if step.tau_s > 0 else s
+    if lead is not None:
+        extra = step.tilt[1] * lead.b_ddot + step.tilt[2] * lead.b_dddot
+        turn = turn + extra - float(extra @ b) * b
+        s_c += step.thrust[1] * lead.s_ddot + step.thrust[2] * lead.s_dddot
+    size = float(np.linalg.norm(turn))
+    angle = min(size, MAX_LEAD_RAD)
+    b_c = b if size == 0.0 else math.cos(angle) * b + math.sin(angle) * turn / size
+    return Inverse(b, s, v, b_c, max(0.0, s_c))
+
+
+def respond(b: Array, s: float, b_c: Array, s_c: float, dt: float, step: Step7) -> tuple[Array, float]:
+    """The believed first-order inner loop over dt with the command (b_c, s_c) held: b along the great circle
+    toward b_c, its angle shrinking by exp(-dt / tau_a); s toward s_c by exp(-dt / tau_s) (at once for a zero time
+    constant)."""
+    if step.tau_a > 0:
+        cos = min(1.0, max(-1.0, float(b @ b_c)))
+        angle = math.acos(cos)
+        if angle > 1e-12:
+            left = angle * math.exp(-dt / step.tau_a)
+            b = (math.sin(left) * b + math.sin(angle - left) * b_c) / math.sin(angle)
+            b = b / np.linalg.norm(b)
+        else:
+            b = np.asarray(b_c, dtype=float).copy()
+    else:
+        b = np.asarray(b_c, dtype=float).copy()
+    s = s_c + (s - s_c) * math.exp(-dt / step.tau_s) if step.tau_s > 0 else s_c
+    return b, s
+
+
+def thrust_axis(q_wxyz: Array) -> Array:
+    """The direction (ENU) of a vehicle's thrust, its body -z axis, at the attitude q (body FRD -> NED)."""
+    return frames.ned_to_enu(frames.quaternion_to_matrix(q_wxyz) @ np.array([0.0, 0.0, -1.0]))
+
+
+class InnerLoop:
+    """Step 7 in the sampled loop: ``demand, delivered = inner(t, z, xi, jet, u, dt, attitude)`` per period, jet the
+    rows (p_*, .., p_*^(7)) at t, attitude the vehicle's measured attitude (FRD -> NED quaternion) or None.
+
+    ``compensate``: command through the inverse (else u as it is); u_dot is computed either way (the ``attitude``
+    output's body-rate feed-forward needs it). ``delivered`` is the estimate of the force the vehicle delivers at t.
+    ``observer_rate_1_s``: the :class:`AccelerationObserver`'s rate; 0 uses the winds the law's estimates d_T, D_T
+    stand for (:func:`estimated_winds`) in z_dot.
+    """
+
+    def __init__(self, gains: Gains, step: Step7, compensate: bool, hover_n: float, observer_rate_1_s: float,
+                 compiled_law: bool = True) -> None:
+        self.step, self.compensate = step, compensate
+        self.belief = Params(gains.M, gains.m, gains.l, gains.g)
+
+        def load(function: ca.Function) -> compiled.BufferedFunction:
+            buffered = compiled.BufferedFunction(compiled.compile_function(function)[0] if compiled_law else function)
+            buffered.inputs[3][:] = gains.vector()
+            return buffered
+
+        self._rate = load(rate_function())
+        self._lead = load(lead_function()) if compensate and step.higher_order else None
+        self.observer = AccelerationObserver(self.belief, observer_rate_1_s) if observer_rate_1_s > 0 else None
+        self.b, self.s = E3.copy(), float(hover_n)   # the believed response's state: direction, thrust
+        self._interval: tuple[Array, float, float] | None = None   # (b, s, s_c) at the last period's start
+
+    @classmethod
+    def from_mission(cls, m: Mission, gains: Gains, compiled_law: bool = True) -> InnerLoop | None:
+        """The mission's step 7: None where nothing needs it (no compensation, and an output without rates)."""
+        compensate = belief_mod.belief(m).compensation
+        if not compensate and m.vehicle.output != "attitude":
+            return None
+        return cls(gains, Step7.from_mission(m), compensate, (gains.M + gains.m) * gains.g,
+                   m.controller.acceleration_observer_rate_1_s, compiled_law)
+
+    @property
+    def jet_order(self) -> int:
+        """The highest derivative of p_* a period needs: 7 for the higher-order lead, else 5 (u_dot)."""
+        return JET_ROWS - 1 if self._lead is not None else 5
+
+    def winds(self, xi: Array) -> tuple[Array, Array]:
+        """The winds (w, W) z_dot is computed with: the observer's, or those the estimates d_T, D_T stand for."""
+        return self.observer.winds if self.observer is not None else estimated_winds(xi, self.belief)
+
+    def _args(self, z: Array, xi: Array, jet: Array) -> tuple[Array, Array, Array]:
+        rows = np.zeros((JET_ROWS, 3))
+        given = np.asarray(jet, dtype=float)[:JET_ROWS]
+        rows[:given.shape[0]] = given
+        return np.asarray(z, dtype=float), np.asarray(xi, dtype=float), rows.reshape(3 * JET_ROWS)
+
+    def rate(self, z: Array, xi: Array, jet: Array, f: Array, w: Array, W: Array) -> tuple[Array, Array]:
+        """(u_dot, B^T grad_z V_6) at (z, xi), the jet (p_*, .., p_*^(5) used), the delivered force f and the winds
+        (w, W) (fresh arrays)."""
+        z, xi, rows = self._args(z, xi, jet)
+        u_dot, cross = self._rate(z, xi, rows, self._rate.inputs[3], f, w, W)
+        return u_dot.copy(), cross.copy()
+
+    def lead(self, z: Array, xi: Array, jet: Array, w: Array, W: Array) -> Lead:
+        """u's second and third rates (:func:`lead_function`; the jet up to p_*^(7))."""
+        assert self._lead is not None, "built only where a higher-order belief needs it"
+        z, xi, rows = self._args(z, xi, jet)
+        b2, b3, s2, s3 = self._lead(z, xi, rows, self._lead.inputs[3], w, W)
+        return Lead(b2.copy(), b3.copy(), float(s2[0]), float(s3[0]))
+
+    def __call__(self, t: float, z: Array, xi: Array, jet: Array, u: Array, dt: float,
+                 attitude: Array | None = None) -> tuple[Demand, Array]:
+        step = self.step
+        if attitude is not None and step.tau_a > 0:
+            self.b = thrust_axis(attitude)
+        b, s = delivered_parts(u, self.b, self.s, step)
+        delivered = s * b
+        if self.observer is not None:
+            interval = None
+            if self._interval is not None:  # the thrust moved from s0 to s, or was s_c0 all along (tau_s = 0)
+                b0, s0, s_c0 = self._interval
+                interval = 0.5 * (s0 * b0 + s * b) if step.tau_s > 0 else 0.5 * s_c0 * (b0 + b)
+            self.observer.update(t, z, interval)
+        w, W = self.winds(xi)
+        if self._lead is not None:  # a higher-order inner loop: feed-forward along the loop with f = u
+            size = float(np.linalg.norm(u))
+            u_dot = self.rate(z, xi, jet, u, w, W)[0]
+            inv = invert(u, u_dot, np.zeros(3), u / size, size, step, self.lead(z, xi, jet, w, W))
+            command, b_c, s_c = inv.command, inv.b_c, inv.s_c
+        elif self.compensate:
+            u_dot, cross = self.rate(z, xi, jet, delivered, w, W)
+            inv = invert(u, u_dot, cross, b, s, step)
+            command, b_c, s_c = inv.command, inv.b_c, inv.s_c
+        else:
+            u_dot = self.rate(z, xi, jet, delivered, w, W)[0]
+            command, b_c, s_c = np.asarray(u, dtype=float), np.asarray(u, dtype=float) / np.linalg.norm(u), \
+                float(np.linalg.norm(u))
+        self._interval = (b, s, s_c)
+        self.b, self.s = respond(b, s, b_c, s_c, dt, step)
+        return Demand(u, u_dot, command), delivered
