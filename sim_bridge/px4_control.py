@@ -64,6 +64,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from offboard.kernel.frames import quat_multiply
+
 Array = NDArray[np.float64]
 FLT_EPSILON = 1.1920929e-07  # PX4's float thresholds, kept at float32's value
 CONSTANTS_ONE_G_M_S2 = 9.80665  # PX4's CONSTANTS_ONE_G, used by the acceleration -> thrust mapping
@@ -204,14 +206,6 @@ def _unit_quat(value: ArrayLike, name: str) -> Array:
     return q / norm
 
 
-def quat_multiply(a: ArrayLike, b: ArrayLike) -> Array:
-    """Hamilton product a * b of quaternions (w, x, y, z)."""
-    aw, ax, ay, az = np.asarray(a, dtype=float)
-    bw, bx, by, bz = np.asarray(b, dtype=float)
-    return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw])
 
 
 def quat_conjugate(q: ArrayLike) -> Array:

@@ -201,14 +201,6 @@ class QuadrotorState:
 
 # --- quaternion helpers (w, x, y, z), Hamilton product ------------------------------------------------------
 
-def quat_multiply(a: ArrayLike, b: ArrayLike) -> Array:
-    """Hamilton product a * b of two quaternions (w, x, y, z)."""
-    aw, ax, ay, az = np.asarray(a, dtype=float)
-    bw, bx, by, bz = np.asarray(b, dtype=float)
-    return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw])
 
 
 def rotation_matrix_frd_to_ned(q_frd_to_ned: ArrayLike) -> Array:

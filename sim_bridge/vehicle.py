@@ -65,6 +65,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from offboard.kernel.mavlink.setpoints import tilt_attitude  # the app's construction, one definition
 from offboard.kernel import frames, multirotor
 from offboard.kernel.errors import BadInput
 from offboard.kernel.mavlink import setpoints
@@ -139,37 +140,6 @@ class Vehicle(Protocol):
 
 
 # ---- attitude helpers -------------------------------------------------------------------------------------
-
-def _matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method, the stable branch)."""
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    quat = np.array(q)
-    return quat / np.linalg.norm(quat) * (1.0 if quat[0] >= 0 else -1.0)
-
-
-def tilt_attitude(force_ned_n: np.ndarray, yaw_ned_rad: float) -> np.ndarray:
-    """The attitude (FRD -> NED) whose body -z axis points along the force, at heading yaw (a multirotor's)."""
-    norm = float(np.linalg.norm(force_ned_n))
-    z_b = -force_ned_n / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
-    heading = np.array([math.cos(yaw_ned_rad), math.sin(yaw_ned_rad), 0.0])
-    y_b = np.cross(z_b, heading)
-    if np.linalg.norm(y_b) < 1e-9:  # thrust horizontal along the heading: any roll will do
-        y_b = np.array([-math.sin(yaw_ned_rad), math.cos(yaw_ned_rad), 0.0])
-    y_b /= np.linalg.norm(y_b)
-    return _matrix_to_quaternion(np.column_stack([np.cross(y_b, z_b), y_b, z_b]))
-
 
 def slerp(q0: np.ndarray, q1: np.ndarray, fraction: float) -> np.ndarray:
     """The rotation fraction of the way from q0 to q1 along the shorter arc."""

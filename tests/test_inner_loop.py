@@ -20,7 +20,6 @@ from offboard.kernel import frames, inner_loop, mission, trajectory
 from offboard.kernel.mavlink import px4, setpoints
 from offboard.kernel.mavlink.codec import Codec, parse_datagram
 from offboard.kernel.model import Params, disturbances, dynamics
-from sim_bridge.autopilot import tilt_attitude as bridge_tilt_attitude
 
 PHYSICAL = Params(1.1, 0.4, 1.1)
 BASELINE = "missions/paper/baseline.toml"
@@ -77,16 +76,6 @@ def inner(g: Gains, step: comp.Step7, compensate: bool = True) -> comp.InnerLoop
 
 
 # ---- the attitude of a force, and its rate ----------------------------------------------------------------------
-
-def test_kernel_tilt_attitude_is_the_bridges(rng: np.random.Generator) -> None:
-    """The kernel's own tilt attitude (it may not import the bridge) is the bridge's, quaternion for quaternion."""
-    for _ in range(500):
-        force, yaw = rng.normal(size=3) * rng.choice([0.1, 10.0]), rng.uniform(-4, 4)
-        a, b = setpoints.tilt_attitude(force, yaw), bridge_tilt_attitude(force, yaw)
-        assert min(np.abs(a - b).max(), np.abs(a + b).max()) < 1e-12
-        body_minus_z = frames.quaternion_to_matrix(a) @ np.array([0.0, 0.0, -1.0])
-        np.testing.assert_allclose(body_minus_z, force / np.linalg.norm(force), atol=1e-12)
-
 
 def test_tilt_body_rates_are_the_attitudes_derivative(rng: np.random.Generator) -> None:
     """omega of R_dot = R S(omega) along F + h F_dot, against a central difference of the tilt matrix."""
