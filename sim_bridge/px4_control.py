@@ -420,7 +420,7 @@ def quadx_mix_matrix(arm_length_m: float = 0.17, km_m: float = 0.05) -> tuple[Ar
     allocated (normalised) control of motor commands u is ``s * (B @ u)``.
     """
     b = quadx_effectiveness(arm_length_m, km_m)
-    mix = np.linalg.pinv(b)
+    mix: Array = np.asarray(np.linalg.pinv(b), dtype=float)
     scale = np.ones(4)
     rp = math.sqrt(max(float(mix[:, ROLL] @ mix[:, ROLL]), float(mix[:, PITCH] @ mix[:, PITCH])) / (NUM_MOTORS / 2))
     scale[ROLL] = scale[PITCH] = rp
