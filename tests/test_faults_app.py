@@ -127,11 +127,15 @@ def test_a_figure_that_comes_out_nan_is_an_error():
 
 @pytest.mark.slow
 def test_no_input_ends_in_a_traceback(tmp_path):
-    """As processes: the refusals above are one line and exit 2, never "internal" (row 16)."""
+    """As processes: the refusals above are one line and exit 2, never "internal" (rows 1, 13, 14 and 16)."""
     (tmp_path / "deep.toml").write_text(deep_arrays(5000))
     (tmp_path / "junk.toml").write_bytes(bytes(range(256)) * 8)
+    (tmp_path / "M.toml").write_text(BASELINE.read_text())
     for argv in (["check", "/dev/urandom"], ["check", "deep.toml"], ["check", "junk.toml"],
-                 ["sim", str(BASELINE), "--duration", "inf"], ["check", str(BASELINE), "--set", "load.mass_kg=inf"]):
+                 ["sim", str(BASELINE), "--duration", "inf"], ["check", str(BASELINE), "--set", "load.mass_kg=inf"],
+                 ["check", str(BASELINE), "--set", "trajectory.radius_m=inf"],
+                 ["fly", str(BASELINE), "--set", "link.telemetry_timeout_s=inf"],
+                 ["fly", "M.toml", "--log", "M.toml"], ["fly", "M.toml", "--log", "f.mcap", "--metrics", "f.tlog"]):
         out = subprocess.run([*SLUNGLOAD, *argv], cwd=tmp_path, capture_output=True, text=True, timeout=120)
         assert out.returncode == 2 and "Traceback" not in out.stderr and "internal" not in out.stderr, argv
         assert len(out.stderr.strip().splitlines()) == 1, (argv, out.stderr)

@@ -56,11 +56,16 @@ class MemoryBridge:
 
     async def run(self) -> None:
         """The bridge's clock: a step per telemetry period of wall time, except in OFFBOARD flight, where a step
-        waits for the setpoint that answers the latest state sample (lockstep)."""
+        waits for the setpoint that answers the latest state sample (lockstep), and before the flight, where a
+        step comes as soon as the app has answered the latest sample (its setpoint stream before arming)."""
         ap = self.autopilot
         while self.answering:
             self._deliver(ap.tick())
             if not ap.offboard_flight:
+                if ap.t0_boot_ms is None:
+                    await asyncio.sleep(0)  # the app's answer, if it streams, comes on this turn of the loop
+                    if 0 < ap.telemetry_stamp_ms <= ap.setpoint_stamp_ms:
+                        continue
                 await asyncio.sleep(ap.dt)
                 continue
             deadline = time.monotonic() + LOCKSTEP_WAIT_S

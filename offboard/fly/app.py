@@ -80,7 +80,7 @@ from offboard.log.schema import FAILSAFE_PREFIX, LinkHealth, LogError, LogSample
 from offboard.log.writer import FlightLog
 from offboard.metrics import MetricsError
 
-PRESTREAM_S = 0.5
+PRESTREAM_S = 0.5  # s of the autopilot's clock that the setpoint stream flows before arming
 LAND_TIMEOUT_S = 120.0
 STATE_MESSAGES = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
 LOAD_MESSAGES = (mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_WINCH_STATUS)
@@ -186,6 +186,7 @@ class Flight:
         self.started = False                     # OFFBOARD acknowledged
         self.last_stamp_ms = -1
         self.last_flight_stamp_ms: int | None = None
+        self.prestream_from_ms: int | None = None  # the stamp of the first sample the stream answered
         self.dt_s = 1.0 / m.link.rate_hz
         self.u_prestream = equilibrium(self.traj, self.belief, np.zeros(3), np.zeros(3), 0.0)[1]
         self.setpoints_sent = 0
@@ -333,6 +334,8 @@ class Flight:
         if self.started and self.t0_ms is None:
             self.t0_ms = v.stamp_ms
         if self.t0_ms is None or v.stamp_ms < self.t0_ms:
+            if self.prestream_from_ms is None:
+                self.prestream_from_ms = v.stamp_ms
             self._send_force(self.u_prestream, v.stamp_ms)
             return
         if self.last_flight_stamp_ms is not None:
@@ -489,7 +492,9 @@ class Flight:
                          f"no vehicle and load state (load: system {m.link.load_system} component "
                          f"{m.link.load_component})")
         self.progress.phase("state received: vehicle and load")
-        await asyncio.sleep(PRESTREAM_S)  # the setpoint stream (>= 2 Hz) must flow before arming and OFFBOARD
+        # The setpoint stream (>= 2 Hz) must flow before arming and OFFBOARD, timed on the autopilot's stamps (an
+        # autopilot that steps on each answer, as an in-process one may, need not wait for the wall clock).
+        await self._wait(self._prestreamed, m.link.connect_timeout_s, f"{PRESTREAM_S:g} s of the setpoint stream")
         self._clear_for_take_off()
         ack = await self.command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         if not ack.accepted:
@@ -562,6 +567,11 @@ class Flight:
                                                     f"{px4.result_name(ack.result)}")
             except link.CommandTimeout:
                 self.log.event(None, "warning", f"no answer to SET_MESSAGE_INTERVAL of message {msg_id}")
+
+    def _prestreamed(self) -> bool:
+        v = self.tm.vehicle
+        return (self.prestream_from_ms is not None and v is not None
+                and v.stamp_ms - self.prestream_from_ms >= PRESTREAM_S * 1e3)
 
     async def _wait(self, ready: Callable[[], bool], timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
