@@ -6,12 +6,14 @@ autopilot, equal to ``fly --lockstep`` to float32), run in-process; a run whose 
 ``--diverged-m`` is stopped there and reported as diverged (the simulation has no failsafe). Columns:
 
 * attitude, off: ``vehicle.output = "attitude"`` without compensation (u's attitude as it is);
-* attitude, on: the same with section 5's order-3 feed-forward (docs/inner_loop.md);
+* attitude, on: the same with compensation: the rates law (steps 7 to 9) through PX4's attitude P loop inverted
+  (docs/inner_loop.md, section 10);
 * rates, off: ``vehicle.output = "rates"``, step 7 alone (the rate loop and rotors taken as instantaneous);
 * rates, on: steps 7 to 9 (docs/inner_loop.md, section 9).
 
 Prints a markdown table (RMS error over the last 20 s, and in brackets the lowest true tension) and writes a
-figure. A rates column stands for every MC_ROLL_P (the attitude loop is bypassed), so it is flown at 6.5 only.
+figure. A rates column stands for every MC_ROLL_P (the attitude loop is bypassed), so it is flown at 6.5 only;
+the attitude columns go through PX4's attitude loop and are flown at every MC_ROLL_P.
 
     .venv/bin/python tools/quadrotor_sweep.py [--full] [--workers 2] [--figure docs/figures/quadrotor_sweep.png]
         [--json outcomes.json]; --replot outcomes.json redraws them
@@ -37,7 +39,7 @@ COLUMNS = {"attitude, off": ["vehicle.output=attitude", "controller.inner_loop_c
            "attitude, on": ["vehicle.output=attitude", "controller.inner_loop_compensation=true"],
            "rates, off": ["vehicle.output=rates", "controller.inner_loop_compensation=false"],
            "rates, on": ["vehicle.output=rates", "controller.inner_loop_compensation=true"]}
-VARIANT_COLUMNS = ("rates, off", "rates, on")
+VARIANT_COLUMNS = ("attitude, on", "rates, off", "rates, on")
 ATTITUDE_COLUMNS = ("attitude, off", "attitude, on")
 # A rates setpoint bypasses PX4's attitude loop: MC_ROLL_P does not enter the rates columns (the bridge runs
 # attitude_control only for an attitude setpoint), so they are flown at this value and stand for every MC_ROLL_P.

@@ -25,12 +25,13 @@ u_dot must be taken along the loop the vehicle flies, with the delivered force i
 (f = u) the force error feeds back through du/dz B with a gain tau ||du/dV|| / M of about 2, and the closed loop
 linearised at hover has an eigenvalue of +4.7 /s (docs/inner_loop.md).
 
-A higher-order belief (a2 or a3 set: PX4's attitude and rate loops, relative degree 3) is inverted by
-feed-forward instead: the command is u's direction turned by a1 b_u' + a2 b_u'' + a3 b_u''' (tangent part) and
-its size ||u|| + a1 s_u' + a2 s_u'' + a3 s_u''', b_u = u / ||u||, s_u = ||u||, their rates exact by AD along the
-closed loop with f = u (:func:`lead_function`; p_* up to its 7th derivative). The loop's own derivatives would
-need the chain's inner states (f, f_dot, f_ddot); this inverse is approximate and has no W_7 (docs/inner_loop.md:
-linearised at hover it is stable where the first-order inverse is not).
+A higher-order belief (a2 or a3 set: PX4's attitude and rate loops, relative degree 3; the quadrotor's
+``acceleration`` output) is inverted by feed-forward instead: the command is u's direction turned by
+a1 b_u' + a2 b_u'' + a3 b_u''' (tangent part) and its size ||u|| + a1 s_u' + a2 s_u'' + a3 s_u''',
+b_u = u / ||u||, s_u = ||u||, their rates exact by AD along the closed loop with f = u (:func:`lead_function`;
+p_* up to its 7th derivative). The loop's own derivatives would need the chain's inner states (f, f_dot,
+f_ddot); this inverse is approximate and has no W_7 (docs/inner_loop.md: linearised at hover it is stable where
+the first-order inverse is not).
 
 The winds in z_dot: the law's estimates do not determine them (Remark 7.14; D_T learns D only along the cable),
 and u is steep in the vehicle's velocity, so z_dot is taken with the winds an :class:`AccelerationObserver`
@@ -56,6 +57,7 @@ from offboard.kernel import compiled
 from offboard.control.controller import Gains
 from offboard.kernel import frames
 from offboard.kernel import inner_loop as belief_mod
+from offboard.kernel.attitude_loop import attitude_for_rates, mean_run_time
 from offboard.kernel.errors import BadInput
 from offboard.kernel.mavlink.setpoints import Demand
 from offboard.kernel.mission import Mission
@@ -406,7 +408,6 @@ NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 # The constants vector of :func:`rates_function`, by name (docs/inner_loop.md, section 9).
 RATES_CONSTANTS = ("J_x", "J_y", "J_z", "tau_m", "k_f", "k_w", "k_t", "inv_gamma_f", "r_w", "r_t", "k_psi",
                    "psi_sp")
-RATES_STATE = 12 + 12 + 21 + 9 + 3 + 1   # (z, xi, jet rows 0..6, R, omega, s): the state the rates depend on
 
 
 def _skew(w: ca.SX) -> ca.SX:
@@ -498,11 +499,14 @@ class RateLoop:
     inside the held setpoint) and I_int the believed integrator. The believed state (s, tau, I_int) is advanced
     over the period as the rotors and the integrator respond to the command held: the exact first-order step of
     the rotors, one Euler step of the integrator. ``compensate`` false: the rate loop and the rotors are taken
-    as instantaneous (omega_sp = omega_d, thrust <u, b>)."""
+    as instantaneous (omega_sp = omega_d, thrust <u, b>). ``attitude_output``: the quadrotor's ``attitude`` output
+    (docs/inner_loop.md, section 10): the body-rate setpoint is sent as the attitude whose PX4 attitude P loop asks
+    for it (:func:`offboard.kernel.attitude_loop.attitude_for_rates`), inverted at the attitude predicted for the
+    mean time of the loop's passes in the period; the demand carries it."""
 
     def __init__(self, gains: Gains, belief: belief_mod.RateLoopBelief, compensate: bool, observer_rate_1_s: float,
-                 compiled_law: bool = True) -> None:
-        self.belief, self.compensate = belief, compensate
+                 compiled_law: bool = True, attitude_output: bool = False) -> None:
+        self.belief, self.compensate, self.attitude_output = belief, compensate, attitude_output
         self.params = Params(gains.M, gains.m, gains.l, gains.g)
         function = rates_function(belief.inv_gamma_f > 0)
         self._f = compiled.BufferedFunction(compiled.compile_function(function)[0] if compiled_law else function)
@@ -519,10 +523,11 @@ class RateLoop:
     def from_mission(cls, m: Mission, gains: Gains, compiled_law: bool = True) -> RateLoop:
         b = belief_mod.rate_loop_belief(m)
         if b.motor_time_constant_s <= 0:
-            raise BadInput(f"{m.source}: vehicle.output = \"rates\" needs a rotor lag > 0 "
-                           f"(controller.model.motor_time_constant_s or vehicle.motor_time_constant_s)")
+            raise BadInput(f"{m.source}: vehicle.output = \"{m.vehicle.output}\" through the rate loop needs a rotor "
+                           f"lag > 0 (controller.model.motor_time_constant_s or vehicle.motor_time_constant_s)")
         compensate = belief_mod.belief(m).compensation
-        return cls(gains, b, compensate, m.controller.acceleration_observer_rate_1_s, compiled_law)
+        return cls(gains, b, compensate, m.controller.acceleration_observer_rate_1_s, compiled_law,
+                   m.vehicle.output == "attitude")
 
     jet_order = JET_ROWS - 1
 
@@ -590,11 +595,25 @@ class RateLoop:
         s_c = min(max(s_c, 0.0), b.max_collective_thrust_n)
         limits = np.array(b.max_rates_rad_s)
         rates_sp = np.clip(rates_sp, -limits, limits)
+        q_sp = None
+        if self.attitude_output:   # PX4's attitude P loop inverted at the mean time of its runs in the period
+            q_mid = predicted_attitude(q, omega, self._omega_dot(omega), mean_run_time(dt))
+            q_sp, rates_sp = attitude_for_rates(q_mid, rates_sp, b.attitude_p, b.yaw_weight)
         tau_c = self.torque_of(rates_sp, omega, dt)   # what the PID makes of the setpoint sent (limited)
         self._previous = (np.asarray(q, dtype=float), delivered)
         self._advance(omega, rates_sp, tau_c, s_c, dt)
         self.rates_sp, self.collective_n = rates_sp, s_c
-        return Demand(np.asarray(u, dtype=float), u_dot, s_c * b_axis, rates_sp, s_c), delivered
+        return Demand(np.asarray(u, dtype=float), u_dot, s_c * b_axis, rates_sp, s_c, q_sp), delivered
+
+
+def predicted_attitude(q_wxyz: Array, omega: Array, omega_dot: Array, t: float) -> Array:
+    """The attitude (FRD -> NED quaternion) t seconds on from q with the body rates omega + omega_dot t (FRD):
+    q exp(theta / 2), theta = omega t + omega_dot t^2 / 2 (exact to second order in t)."""
+    theta = np.asarray(omega, dtype=float) * t + 0.5 * np.asarray(omega_dot, dtype=float) * t * t
+    angle = float(np.linalg.norm(theta))
+    half = 0.5 if angle < 1e-12 else math.sin(0.5 * angle) / angle
+    turn = np.array([math.cos(0.5 * angle), *(half * theta)])
+    return frames.quat_multiply(np.asarray(q_wxyz, dtype=float), turn)
 
 
 def _mean_rates(q0: Array, q1: Array, dt: float) -> Array:
@@ -609,8 +628,10 @@ def _mean_rates(q0: Array, q1: Array, dt: float) -> Array:
 
 
 def inner_loop(m: Mission, gains: Gains, compiled_law: bool = True) -> InnerLoop | RateLoop | None:
-    """The mission's law below u: :class:`RateLoop` for the ``rates`` output, else step 7
+    """The mission's law below u: :class:`RateLoop` for the ``rates`` output and for the quadrotor's compensated
+    ``attitude`` output (its rate setpoint carried by the attitude, docs/inner_loop.md section 10), else step 7
     (:meth:`InnerLoop.from_mission`, None where nothing needs it)."""
-    if m.vehicle.output == "rates":
+    if m.vehicle.output == "rates" or (m.vehicle.output == "attitude" and m.vehicle.kind == "quadrotor"
+                                       and belief_mod.belief(m).compensation):
         return RateLoop.from_mission(m, gains, compiled_law)
     return InnerLoop.from_mission(m, gains, compiled_law)

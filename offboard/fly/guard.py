@@ -8,8 +8,9 @@ that reason a failsafe (the law stops, HOLD is commanded, exit 3).
   ``vehicle.max_thrust_n`` (|thrust_body| <= 1 per axis, so nothing is clipped on the wire); ``acceleration``,
   ||a_sp|| <= ``vehicle.max_acceleration_m_s2`` and the thrust a_sp - g within ``vehicle.max_tilt_deg`` of the
   vertical; ``attitude``, the collective thrust within the largest one its message is normalised by, and the
-  force within ``vehicle.max_tilt_deg`` of the vertical; ``rates``, the body rates finite and within the autopilot's
-  MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX and the collective thrust within 0..F_max.
+  thrust axis of the attitude sent within ``vehicle.max_tilt_deg`` of the vertical; ``rates``, the body rates
+  finite and within the autopilot's MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX and the collective thrust
+  within 0..F_max.
 * :class:`TelemetryCheck` (the law's input): each body's stream sample by sample. A position or velocity that is
   not finite; a stamp more than max(``link.max_stamp_jump_s``, the staleness limit) after the previous one; a
   velocity that changed by more than ``link.max_accel_m_s2`` dt + ``link.jump_tolerance_m_s`` or a position that
@@ -97,7 +98,7 @@ class SetpointGuard:
         if isinstance(self.output, RatesOutput):
             reason = None   # the rates and the thrust are checked before the message is built (setpoint)
         elif isinstance(self.output, AttitudeOutput):
-            reason = self._attitude(force, self.output.max_collective_thrust_n)
+            reason = self._attitude(force, self.output.max_collective_thrust_n, np.asarray(msg.q, dtype=float))
         else:
             reason = (self._thrust_body(force) if isinstance(self.output, ThrustBodyOutput)
                       else self._acceleration(np.asarray(sent.setpoint_ned, dtype=float)))
@@ -114,16 +115,21 @@ class SetpointGuard:
                     f"vehicle.max_thrust_n = {list(v.max_thrust_n)} N per body axis")
         return None
 
-    def _attitude(self, force_enu: Array, max_collective_n: float) -> str | None:
-        """attitude output: the collective thrust ||F|| within the believed largest one (normalised <= 1, so nothing
-        is clipped on the wire) and the force within ``vehicle.max_tilt_deg`` of the vertical."""
+    def _attitude(self, force_enu: Array, max_collective_n: float, q_sent: Array) -> str | None:
+        """attitude output: the collective thrust ||F|| (the commanded force's size, which the message carries)
+        within the believed largest one (normalised <= 1, so nothing is clipped on the wire) and the thrust axis
+        of the attitude sent within ``vehicle.max_tilt_deg`` of the vertical."""
         size = float(np.linalg.norm(force_enu))
         if size > max_collective_n * (1.0 + THRUST_BODY_TOLERANCE):
             return (f"collective thrust {size:.4g} N above the largest, {max_collective_n:.4g} N "
                     f"((M + m) g / controller.model.hover_thrust)")
-        tilt = tilt_deg(frames.enu_to_ned(force_enu) / size + setpoints.GRAVITY_NED) if size > 0 else 0.0
+        norm = float(np.linalg.norm(q_sent))
+        if not math.isfinite(norm) or norm < 0.5:
+            return f"the attitude sent {_fmt(q_sent)} is not a rotation"
+        up = frames.quaternion_to_matrix(q_sent / norm)[2, 2]   # cos of the body z axis's angle to NED down
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(up)))))
         if tilt > self.m.vehicle.max_tilt_deg:
-            return f"the force tilts {tilt:.1f} deg from the vertical, above vehicle.max_tilt_deg = " \
+            return f"the attitude sent tilts {tilt:.1f} deg from the vertical, above vehicle.max_tilt_deg = " \
                    f"{self.m.vehicle.max_tilt_deg:g} (force {_fmt(force_enu)} N ENU)"
         return None
 

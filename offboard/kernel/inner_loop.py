@@ -16,11 +16,12 @@ flies (``vehicle.kind``):
 * fully_actuated: the tilt follows its setpoint through the first-order response of
   ``plant.attitude_time_constant_s`` (tau, 0, 0); the thrust at once (0, 0, 0); hover_thrust =
   (M + m) g / ``vehicle.max_thrust_n[2]``;
-* quadrotor: the tilt through PX4's attitude P loop around its rate PID, the rotors' first-order lag and the
-  rigid body (:func:`px4_tilt_response`, linearised per roll axis), whose inverse is fitted by least squares over
-  :data:`FIT_BAND_RAD_S` (the exact inverse has relative degree 3 and a slow pole at the rate PID's zero
-  -I/P: :func:`fit_inverse`); the thrust through the four rotors' common lag (``vehicle.motor_time_constant_s``,
-  0, 0); hover_thrust = :func:`offboard.kernel.multirotor.true_hover_fraction`.
+* quadrotor (what its ``acceleration`` output compensates with; its compensated ``attitude`` output and its
+  ``rates`` output take :class:`RateLoopBelief` instead): the tilt through PX4's attitude P loop around its rate
+  PID, the rotors' first-order lag and the rigid body (:func:`px4_tilt_response`, linearised per roll axis),
+  whose inverse is fitted by least squares over :data:`FIT_BAND_RAD_S` (the exact inverse has relative degree 3
+  and a slow pole at the rate PID's zero -I/P: :func:`fit_inverse`); the thrust through the four rotors' common
+  lag (``vehicle.motor_time_constant_s``, 0, 0); hover_thrust = :func:`offboard.kernel.multirotor.true_hover_fraction`.
 
 The largest collective thrust the ``attitude`` output normalises by is F_max = (M_hat + m_hat) g / hover_thrust
 with the controller's masses (``controller.model``): the bridge's ``vehicle.max_thrust_n[2]`` (fully actuated)
@@ -142,8 +143,10 @@ class RateLoopBelief:
     ``motor_time_constant_s`` (> 0), the normalised-torque scale ``torque_scale_n_m`` (N m per unit of PX4's
     normalised roll, pitch, yaw torque: 2 L T_max, 2 L T_max, 4 k_m T_max), the largest collective thrust
     ``max_collective_thrust_n`` (4 T_max), PX4's rate PID as the autopilot is configured (effective P, I, D, FF
-    per axis, the integrator limits, the rate setpoint limits in rad/s), the heading held (NED, rad) and the gains
-    of steps 7 to 9 (1/s) with the cross-term weights (0: none)."""
+    per axis, the integrator limits, the rate setpoint limits in rad/s), the heading held (NED, rad), the gains
+    of steps 7 to 9 (1/s) with the cross-term weights (0: none), and PX4's attitude P loop above the rate loop
+    (``attitude_p`` = MC_ROLL_P, MC_PITCH_P, MC_YAW_P in 1/s, ``yaw_weight`` = MC_YAW_WEIGHT), which the
+    ``attitude`` output inverts (section 10)."""
 
     inertia_kg_m2: tuple[float, float, float]
     motor_time_constant_s: float
@@ -161,12 +164,14 @@ class RateLoopBelief:
     k_t: float
     k_psi: float
     inv_gamma_f: float
+    attitude_p: tuple[float, float, float]
+    yaw_weight: float
 
 
 def rate_loop_belief(m: Mission) -> RateLoopBelief:
     """The mission's rate-loop belief: ``controller.model.inertia_kg_m2`` and ``motor_time_constant_s`` default to
-    the vehicle's; the rotors' largest thrust is the belief's F_max / 4; PX4's rate gains are the ``[autopilot]``
-    keys (the autopilot's configuration, which the app would read from its parameters)."""
+    the vehicle's; the rotors' largest thrust is the belief's F_max / 4; PX4's rate and attitude gains are the
+    ``[autopilot]`` keys (the autopilot's configuration, which the app would read from its parameters)."""
     v, ap, model, c = m.vehicle, m.autopilot, m.controller.model, m.controller
     inertia = _triple(model.inertia_kg_m2 if model.inertia_kg_m2 is not None else v.inertia_kg_m2)
     tau_m = model.motor_time_constant_s if model.motor_time_constant_s is not None else v.motor_time_constant_s
@@ -184,7 +189,8 @@ def rate_loop_belief(m: Mission) -> RateLoopBelief:
         (ap.mc_rr_int_lim, ap.mc_pr_int_lim, ap.mc_yr_int_lim),
         _triple(np.radians([ap.mc_rollrate_max, ap.mc_pitchrate_max, ap.mc_yawrate_max])),
         frames.yaw_enu_to_ned(math.radians(v.yaw_deg)), k_f, RATES_K_W_FACTOR * k_f,
-        1.0 / tau_m if tau_m > 0 else 0.0, ap.mc_yaw_p, 0.0 if math.isinf(c.gamma_f) else 1.0 / c.gamma_f)
+        1.0 / tau_m if tau_m > 0 else 0.0, ap.mc_yaw_p, 0.0 if math.isinf(c.gamma_f) else 1.0 / c.gamma_f,
+        (ap.mc_roll_p, ap.mc_pitch_p, ap.mc_yaw_p), ap.mc_yaw_weight)
 
 
 def _triple(values: object) -> tuple[float, float, float]:

@@ -17,7 +17,10 @@ wire, both ways (the app sends, the bridge receives), always through :mod:`offbo
   (:attr:`offboard.kernel.inner_loop.InnerLoopBelief.max_collective_thrust_n`), and the body rates (FRD) that
   attitude turns at along the force's rate u_dot (:func:`tilt_body_rates`): a feed-forward. PX4 reads only
   the yaw rate beside an attitude (as its yaw-rate feed-forward) and ignores roll and pitch rates; the
-  compensation of the inner loop's lag therefore lives in the attitude itself (docs/inner_loop.md).
+  compensation of the inner loop's lag therefore lives in the attitude itself (docs/inner_loop.md). On the
+  quadrotor with compensation the attitude is the one whose PX4 rate setpoint is the rates law's (section 10 of
+  docs/inner_loop.md, :mod:`offboard.kernel.attitude_loop`), sent with type mask 7 (body rates ignored) and the
+  rates law's collective thrust.
 
 Every mode sends the *commanded* force of a :class:`Demand`: the law's u of (82), or u through the inverse of
 the inner loop (step 7 of docs/inner_loop.md) when the controller compensates for it.
@@ -244,13 +247,16 @@ class Demand:
     ``rate_enu_n_s`` u's rate along the closed loop (N/s; zero for a held force), ``command_enu_n`` the force to
     command: u itself, or u through the inverse of the inner loop (step 7, docs/inner_loop.md); for the ``rates``
     output (steps 7 to 9, docs/inner_loop.md section 9) also the body-rate setpoint (FRD, rad/s) and the collective
-    thrust (N) to send (None: zero rates and ||command||)."""
+    thrust (N) to send (None: zero rates and ||command||); for the quadrotor's compensated ``attitude`` output
+    (section 10) also the attitude setpoint (FRD -> NED quaternion) whose PX4 rate setpoint is those body rates
+    (None: the tilt attitude of the command)."""
 
     force_enu_n: Array
     rate_enu_n_s: Array
     command_enu_n: Array
     body_rates_frd_rad_s: Array | None = None
     collective_thrust_n: float | None = None
+    attitude_frd_to_ned: Array | None = None
 
     @classmethod
     def held(cls, force_enu_n: Array) -> Demand:
@@ -311,10 +317,29 @@ class AccelerationOutput:
         return msg, Sent(np.array([msg.afx, msg.afy, msg.afz]), None)
 
 
+# SET_ATTITUDE_TARGET with the body rates ignored: attitude and collective thrust (no yaw-rate feed-forward).
+ATTITUDE_THRUST_MASK = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                        | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                        | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+
+
+def inverted_attitude_setpoint(q_sp_wxyz: Array, collective_n: float, max_collective_thrust_n: float,
+                               time_boot_ms: int, target_system: int,
+                               target_component: int) -> mavlink.MAVLink_set_attitude_target_message:
+    """SET_ATTITUDE_TARGET (mask 7, body rates ignored): the attitude q_sp (FRD -> NED) and the collective thrust
+    normalised by max_collective_thrust_n (clipped to 0..1); the rate fields are zero (unused)."""
+    thrust = min(1.0, max(0.0, float(collective_n) / max_collective_thrust_n))
+    return mavlink.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_THRUST_MASK,
+        [float(v) for v in q_sp_wxyz], 0.0, 0.0, 0.0, thrust)
+
+
 @dataclass(frozen=True)
 class AttitudeOutput:
-    """SET_ATTITUDE_TARGET (mask 0): the tilt attitude of the commanded force at ``yaw_deg``, its collective thrust
-    normalised by ``max_collective_thrust_n``, the body rates of u's attitude along u_dot (feed-forward)."""
+    """SET_ATTITUDE_TARGET: a demand that carries an attitude setpoint (the quadrotor's compensated output,
+    docs/inner_loop.md section 10) sends it with its collective thrust (mask 7, body rates ignored); any other
+    sends the tilt attitude of the commanded force at ``yaw_deg``, its collective thrust and the body rates of u's
+    attitude along u_dot (feed-forward, mask 0). The thrust is normalised by ``max_collective_thrust_n``."""
 
     yaw_deg: float
     max_collective_thrust_n: float
@@ -323,8 +348,14 @@ class AttitudeOutput:
     def setpoint(self, demand: Array | Demand, time_boot_ms: int,
                  target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]:
         d = as_demand(demand)
-        msg = attitude_setpoint(d.force_enu_n, d.rate_enu_n_s, d.command_enu_n, self.yaw_deg,
-                                self.max_collective_thrust_n, time_boot_ms, *target)
+        if d.attitude_frd_to_ned is not None:
+            collective = float(np.linalg.norm(d.command_enu_n)) if d.collective_thrust_n is None \
+                else d.collective_thrust_n
+            msg = inverted_attitude_setpoint(d.attitude_frd_to_ned, collective, self.max_collective_thrust_n,
+                                             time_boot_ms, *target)
+        else:
+            msg = attitude_setpoint(d.force_enu_n, d.rate_enu_n_s, d.command_enu_n, self.yaw_deg,
+                                    self.max_collective_thrust_n, time_boot_ms, *target)
         return msg, Sent(frames.enu_to_ned(d.command_enu_n), None)
 
 
