@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from offboard.kernel import mission as mission_mod
 from offboard.kernel import multirotor
+from offboard.kernel.inner_loop import through_rate_loop
 from offboard.control import double_integrator
 from offboard.control.flatness import Feasibility, feasibility
 from offboard.control.sample import compiled_jet_function
@@ -192,11 +193,10 @@ def _check(m: mission_mod.Mission, winds: tuple[Array, Array] | None) -> Report:
     elif m.vehicle.output == "rates":
         report.errors.append(Finding("vehicle.output", "rates (body rates into PX4's rate loop) needs "
                                      "vehicle.kind = \"quadrotor\": the fully actuated vehicle has no rate loop"))
-    if m.vehicle.output == "rates" and (m.controller.model.motor_time_constant_s or
-                                        m.vehicle.motor_time_constant_s) <= 0:
-        report.errors.append(Finding("vehicle.motor_time_constant_s", "the rates output believes a rotor lag > 0 "
-                                     "(its step 9 is the inverse of the lag): set it or controller.model."
-                                     "motor_time_constant_s"))
+    if through_rate_loop(m) and (m.controller.model.motor_time_constant_s or m.vehicle.motor_time_constant_s) <= 0:
+        report.errors.append(Finding("vehicle.motor_time_constant_s", f"the {m.vehicle.output} output believes a "
+                                     "rotor lag > 0 (its step 9 is the inverse of the lag): set it or "
+                                     "controller.model.motor_time_constant_s"))
     if not m.controller.estimators:
         report.warnings.append(Finding("controller.estimators", "the four estimators are off: the law cannot remove "
                                        "the winds (ablation)"))

@@ -124,6 +124,19 @@ def test_the_quadrotors_compensated_attitude_output_flies_the_rates_law() -> Non
         comp.inner_loop(mission.load(ATTITUDE, ["vehicle.motor_time_constant_s=0"]), gains, False)
 
 
+def test_check_refuses_a_zero_rotor_lag_where_the_attitude_carries_the_rates_law() -> None:
+    """``slungload check`` says so before the law does: the compensated attitude output with a zero believed rotor
+    lag is an error naming the key; uncompensated, the rate loop is not believed and nothing is refused."""
+    from offboard import preflight
+
+    keys = {f.key for f in preflight.check(mission.load(ATTITUDE, ["vehicle.motor_time_constant_s=0"])).errors}
+    assert "vehicle.motor_time_constant_s" in keys
+    uncompensated = ["vehicle.motor_time_constant_s=0", "controller.inner_loop_compensation=false"]
+    assert "vehicle.motor_time_constant_s" not in {f.key for f in preflight.check(mission.load(ATTITUDE,
+                                                                                               uncompensated)).errors}
+    assert not preflight.check(mission.load(ATTITUDE)).errors
+
+
 def test_inverted_attitude_on_the_wire_goes_into_the_bridges_attitude_loop() -> None:
     """A period of the attitude mission's law at a tilted, turning attitude: its demand carries the inverted
     attitude; the output's bytes are SET_ATTITUDE_TARGET with type mask 7 (body rates ignored: no yaw-rate

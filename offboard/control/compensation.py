@@ -631,7 +631,6 @@ def inner_loop(m: Mission, gains: Gains, compiled_law: bool = True) -> InnerLoop
     """The mission's law below u: :class:`RateLoop` for the ``rates`` output and for the quadrotor's compensated
     ``attitude`` output (its rate setpoint carried by the attitude, docs/inner_loop.md section 10), else step 7
     (:meth:`InnerLoop.from_mission`, None where nothing needs it)."""
-    if m.vehicle.output == "rates" or (m.vehicle.output == "attitude" and m.vehicle.kind == "quadrotor"
-                                       and belief_mod.belief(m).compensation):
+    if belief_mod.through_rate_loop(m):
         return RateLoop.from_mission(m, gains, compiled_law)
     return InnerLoop.from_mission(m, gains, compiled_law)

@@ -115,6 +115,20 @@ def bridge_defaults(m: Mission) -> tuple[Coefficients, Coefficients, float]:
     return (m.plant.attitude_time_constant_s, 0.0, 0.0), (0.0, 0.0, 0.0), hover
 
 
+def compensates(m: Mission) -> bool:
+    """``controller.inner_loop_compensation``, defaulting to true for a quadrotor and false otherwise."""
+    compensation = m.controller.inner_loop_compensation
+    return m.vehicle.kind == "quadrotor" if compensation is None else compensation
+
+
+def through_rate_loop(m: Mission) -> bool:
+    """Whether the law reaches the vehicle through PX4's rate loop, believed as :class:`RateLoopBelief` (steps 7 to
+    9, docs/inner_loop.md sections 9 and 10): the ``rates`` output, and the quadrotor's compensated ``attitude``
+    output, whose attitude carries the rate setpoint."""
+    attitude = m.vehicle.output == "attitude" and m.vehicle.kind == "quadrotor" and compensates(m)
+    return m.vehicle.output == "rates" or attitude
+
+
 def belief(m: Mission) -> InnerLoopBelief:
     """The mission's inner-loop belief, every default filled in."""
     model = m.controller.model
@@ -122,11 +136,8 @@ def belief(m: Mission) -> InnerLoopBelief:
     tilt = tilt if model.tilt_inverse_s is None else model.tilt_inverse_s
     thrust = thrust if model.thrust_inverse_s is None else model.thrust_inverse_s
     hover = hover if model.hover_thrust is None else model.hover_thrust
-    compensation = m.controller.inner_loop_compensation
-    if compensation is None:
-        compensation = m.vehicle.kind == "quadrotor"
     masses = belief_params(m)
-    return InnerLoopBelief(compensation, tuple(tilt), tuple(thrust), hover,  # type: ignore[arg-type]
+    return InnerLoopBelief(compensates(m), tuple(tilt), tuple(thrust), hover,  # type: ignore[arg-type]
                            (masses.M + masses.m) * GRAVITY_M_S2 / hover)
 
 
