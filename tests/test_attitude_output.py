@@ -79,6 +79,39 @@ def test_inverse_outside_its_domain_asks_for_less_along_the_same_direction(weigh
     assert scaled > 100   # the domain's edges were reached
 
 
+def test_a_setpoint_beyond_the_tilt_limit_asks_for_less_along_the_same_direction(rng: np.random.Generator) -> None:
+    """Attitudes within 50 degrees of level, wanted rates up to the limits, a tilt limit of 60 degrees: the
+    setpoint sent never tilts beyond it (unless the vehicle already does), PX4 asks for the rates the inverse
+    says to 1e-9, those are the wanted ones scaled down along their direction, and the largest such scale to
+    2^-29 (a little more would break the limit); within the limit nothing changes."""
+    limit = math.radians(60.0)
+    scaled = 0
+    for _ in range(1000):
+        params = px4(rng, 0.4, (5.0, 12.0), (3.0, 5.0))
+        heading, tilt, direction = rng.uniform(-math.pi, math.pi), math.radians(rng.uniform(0.0, 50.0)), \
+            rng.uniform(-math.pi, math.pi)
+        yaw = np.array([math.cos(heading / 2), 0.0, 0.0, math.sin(heading / 2)])
+        lean = np.array([math.cos(tilt / 2), math.sin(tilt / 2) * math.cos(direction),
+                         math.sin(tilt / 2) * math.sin(direction), 0.0])
+        q = frames.quat_multiply(yaw, lean)   # tilted by `tilt` from level, at any heading
+        assert attitude_loop.tilt_rad(q) == pytest.approx(tilt, abs=1e-12)
+        wanted = rng.uniform(-1.0, 1.0, size=3) * params.rate_limits_rad_s
+        q_sp, asked = attitude_loop.attitude_within_tilt(q, wanted, params.attitude_p_gains, 0.4, limit)
+        assert attitude_loop.tilt_rad(q_sp) <= limit + 1e-12
+        np.testing.assert_allclose(pc.attitude_control(q, q_sp, params), asked, rtol=0, atol=1e-9)
+        scale = float(asked @ wanted) / float(wanted @ wanted)
+        np.testing.assert_allclose(asked, scale * wanted, rtol=1e-12, atol=1e-12)
+        free, _ = attitude_loop.attitude_for_rates(q, wanted, params.attitude_p_gains, 0.4)
+        if attitude_loop.tilt_rad(free) <= limit:
+            assert scale == pytest.approx(1.0, abs=1e-15)
+        else:
+            scaled += 1
+            beyond, _ = attitude_loop.attitude_for_rates(q, (scale + 2.0 ** -28) * wanted, params.attitude_p_gains,
+                                                         0.4)
+            assert attitude_loop.tilt_rad(beyond) > limit
+    assert scaled > 50   # the limit was reached
+
+
 def test_predicted_attitude_is_the_kinematics_to_second_order(rng: np.random.Generator) -> None:
     """q exp(theta / 2), theta = omega t + omega_dot t^2 / 2, against q_dot = q (0, omega + omega_dot t) / 2
     integrated: the error falls as t^3 (a ninth when t is a third)."""

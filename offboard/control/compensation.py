@@ -57,7 +57,7 @@ from offboard.kernel import compiled
 from offboard.control.controller import Gains
 from offboard.kernel import frames
 from offboard.kernel import inner_loop as belief_mod
-from offboard.kernel.attitude_loop import attitude_for_rates, mean_run_time
+from offboard.kernel.attitude_loop import attitude_within_tilt, mean_run_time
 from offboard.kernel.errors import BadInput
 from offboard.kernel.mavlink.setpoints import Demand
 from offboard.kernel.mission import Mission
@@ -598,7 +598,7 @@ class RateLoop:
         q_sp = None
         if self.attitude_output:   # PX4's attitude P loop inverted at the mean time of its runs in the period
             q_mid = predicted_attitude(q, omega, self._omega_dot(omega), mean_run_time(dt))
-            q_sp, rates_sp = attitude_for_rates(q_mid, rates_sp, b.attitude_p, b.yaw_weight)
+            q_sp, rates_sp = attitude_within_tilt(q_mid, rates_sp, b.attitude_p, b.yaw_weight, b.max_tilt_rad)
         tau_c = self.torque_of(rates_sp, omega, dt)   # what the PID makes of the setpoint sent (limited)
         self._previous = (np.asarray(q, dtype=float), delivered)
         self._advance(omega, rates_sp, tau_c, s_c, dt)

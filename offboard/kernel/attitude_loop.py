@@ -41,6 +41,34 @@ YAW_WEIGHT_MIN = 1e-4
 MAX_ERROR_RAD = 5.0 * math.pi / 6.0
 # The setpoint's twist stays this fraction below a half turn (at the half turn its quaternion's sign is free).
 TWIST_MARGIN = 1e-4
+# Halvings of the rates' scale that keep a setpoint within the tilt limit (attitude_within_tilt): 2^-30 of it.
+TILT_BISECTIONS = 30
+
+
+def tilt_rad(q_frd_to_ned: Array) -> float:
+    """The angle between the body z axis of the attitude q (FRD -> NED) and NED down: its tilt from level."""
+    w, x, y, z = (float(c) for c in q_frd_to_ned)
+    cos = (1.0 - 2.0 * (x * x + y * y)) / (w * w + x * x + y * y + z * z)
+    return math.acos(max(-1.0, min(1.0, cos)))
+
+
+def attitude_within_tilt(q_frd_to_ned: Array, rates_frd_rad_s: Array, p_gains: Sequence[float], yaw_weight: float,
+                         max_tilt_rad: float) -> tuple[Array, Array]:
+    """:func:`attitude_for_rates`, with the setpoint's tilt at most ``max_tilt_rad``: the attitude sent leads the
+    vehicle's by the error the P loop acts on, so a fast turn asked for near the limit would send an attitude beyond
+    it (the setpoint guard refuses it). There the wanted rates are scaled down along their direction, by bisection,
+    to the largest fraction whose setpoint keeps the limit, and the rates so asked for are returned. A vehicle
+    already beyond the limit gets the setpoint of the wanted rates (the guard's to refuse)."""
+    q_sp, asked = attitude_for_rates(q_frd_to_ned, rates_frd_rad_s, p_gains, yaw_weight)
+    if tilt_rad(q_sp) <= max_tilt_rad or tilt_rad(q_frd_to_ned) >= max_tilt_rad:
+        return q_sp, asked
+    wanted = np.asarray(rates_frd_rad_s, dtype=float)
+    keeps, breaks = 0.0, 1.0
+    for _ in range(TILT_BISECTIONS):
+        middle = 0.5 * (keeps + breaks)
+        q_mid, _ = attitude_for_rates(q_frd_to_ned, middle * wanted, p_gains, yaw_weight)
+        keeps, breaks = (middle, breaks) if tilt_rad(q_mid) <= max_tilt_rad else (keeps, middle)
+    return attitude_for_rates(q_frd_to_ned, keeps * wanted, p_gains, yaw_weight)
 
 
 def attitude_for_rates(q_frd_to_ned: Array, rates_frd_rad_s: Array, p_gains: Sequence[float],

@@ -157,7 +157,8 @@ class RateLoopBelief:
     per axis, the integrator limits, the rate setpoint limits in rad/s), the heading held (NED, rad), the gains
     of steps 7 to 9 (1/s) with the cross-term weights (0: none), and PX4's attitude P loop above the rate loop
     (``attitude_p`` = MC_ROLL_P, MC_PITCH_P, MC_YAW_P in 1/s, ``yaw_weight`` = MC_YAW_WEIGHT), which the
-    ``attitude`` output inverts (section 10)."""
+    ``attitude`` output inverts (section 10), keeping the attitude it sends within ``max_tilt_rad``
+    (``vehicle.max_tilt_deg``, the setpoint guard's limit)."""
 
     inertia_kg_m2: tuple[float, float, float]
     motor_time_constant_s: float
@@ -177,6 +178,7 @@ class RateLoopBelief:
     inv_gamma_f: float
     attitude_p: tuple[float, float, float]
     yaw_weight: float
+    max_tilt_rad: float
 
 
 def rate_loop_belief(m: Mission) -> RateLoopBelief:
@@ -201,7 +203,7 @@ def rate_loop_belief(m: Mission) -> RateLoopBelief:
         _triple(np.radians([ap.mc_rollrate_max, ap.mc_pitchrate_max, ap.mc_yawrate_max])),
         frames.yaw_enu_to_ned(math.radians(v.yaw_deg)), k_f, RATES_K_W_FACTOR * k_f,
         1.0 / tau_m if tau_m > 0 else 0.0, ap.mc_yaw_p, 0.0 if math.isinf(c.gamma_f) else 1.0 / c.gamma_f,
-        (ap.mc_roll_p, ap.mc_pitch_p, ap.mc_yaw_p), ap.mc_yaw_weight)
+        (ap.mc_roll_p, ap.mc_pitch_p, ap.mc_yaw_p), ap.mc_yaw_weight, math.radians(v.max_tilt_deg))
 
 
 def _triple(values: object) -> tuple[float, float, float]:
