@@ -65,8 +65,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -74,13 +75,13 @@ from pymavlink.dialects.v20 import common as MAV
 
 from offboard.kernel import frames
 from offboard.kernel.mavlink import px4, setpoints
-from offboard.kernel.mavlink.codec import Codec
+from offboard.kernel.mavlink.codec import Codec, FastType, FramePacker
 from offboard.kernel.mission import Mission
 from offboard.kernel.model import GRAVITY_M_S2
 from sim_bridge.parameters import Parameters, of_mission, retuned
 from sim_bridge.plant import Plant, PlantError
 from sim_bridge.vehicle import AttitudeDemand, Demand, ForceDemand, Quadrotor, RatesDemand, make_vehicle
-from sim_bridge.vehicle import euler_rad, slerp, tilt_attitude  # noqa: F401 - slerp, tilt_attitude: re-exported
+from sim_bridge.vehicle import slerp, tilt_attitude  # noqa: F401 - re-exported
 from sim_bridge.wind import WindModel
 
 HOLD_KP_1_S2 = 2.0      # hold controller: a = kp (P_ref - P) + kd (V_ref - V), on the vehicle
@@ -131,6 +132,9 @@ NAN21 = [math.nan] + [0.0] * 20   # covariance unknown
 ODOMETRY = MAV.MAVLink_odometry_message
 # frame_id LOCAL_NED, child_frame_id BODY_FRD, reset_counter, estimator_type, quality (in wire order)
 ODOMETRY_TAIL = (MAV.MAV_FRAME_LOCAL_NED, MAV.MAV_FRAME_BODY_FRD, 0, MAV.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+ODOMETRY_CONSTANT = (*NAN21, *NAN21, *ODOMETRY_TAIL)   # what follows the pose and velocity, every time
+WINCH_CONSTANT = (math.nan, math.nan, MAV.MAV_WINCH_STATUS_HEALTHY, 0)   # voltage, current, status, temperature
+ZERO_OFFSET_Q = (0.0, 0.0, 0.0, 0.0)   # ATTITUDE_QUATERNION's repr_offset_q
 
 
 RATE_IGNORE_BITS = (MAV.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,  # body roll, pitch, yaw rates ignored
@@ -138,18 +142,10 @@ RATE_IGNORE_BITS = (MAV.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,  # body 
                     MAV.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
 
-def _body_rates(msg: MAV.MAVLink_message) -> list[float]:
-    """SET_ATTITUDE_TARGET's body rates (FRD, rad/s), zero on the axes its type mask ignores."""
-    mask = msg.type_mask
-    roll, pitch, yaw = RATE_IGNORE_BITS
-    return [0.0 if mask & roll else float(msg.body_roll_rate), 0.0 if mask & pitch else float(msg.body_pitch_rate),
-            0.0 if mask & yaw else float(msg.body_yaw_rate)]
-
-
-def _clipped(x: float, y: float, z: float) -> np.ndarray:
+def _clipped(x: float, y: float, z: float) -> tuple[float, float, float]:
     """The vector clipped to -1..1 per axis (a normalised thrust)."""
-    return np.array([-1.0 if x < -1.0 else 1.0 if x > 1.0 else x, -1.0 if y < -1.0 else 1.0 if y > 1.0 else y,
-                     -1.0 if z < -1.0 else 1.0 if z > 1.0 else z])
+    return (-1.0 if x < -1.0 else 1.0 if x > 1.0 else x, -1.0 if y < -1.0 else 1.0 if y > 1.0 else y,
+            -1.0 if z < -1.0 else 1.0 if z > 1.0 else z)
 
 
 def _too_fast(rate: float) -> bool:
@@ -161,12 +157,12 @@ def _too_fast(rate: float) -> bool:
 class Command:
     """The vehicle's current setpoint: a body thrust at an attitude (thrust_body) or a world force."""
 
-    q_wxyz: np.ndarray | None = None       # attitude setpoint, FRD -> NED
-    thrust_body: np.ndarray | None = None  # normalised, FRD
+    q_wxyz: tuple[float, float, float, float] | None = None   # attitude setpoint, FRD -> NED
+    thrust_body: tuple[float, float, float] | None = None     # normalised, FRD
     force_ned_n: np.ndarray | None = None  # world force (acceleration and force setpoints)
     position_ned_m: np.ndarray | None = None   # position/velocity targets through the hold controller
     velocity_ned_m_s: np.ndarray | None = None
-    rates_frd_rad_s: np.ndarray | None = None  # rates-only attitude setpoint (a quadrotor's rate loop)
+    rates_frd_rad_s: tuple[float, float, float] | None = None  # rates-only attitude setpoint (a quadrotor's rate loop)
     yaw_rate_rad_s: float = 0.0                # beside an attitude: PX4's yaw_sp_move_rate (a quadrotor)
 
 
@@ -185,6 +181,14 @@ class Autopilot:
         self.k = 0
         self.vehicle_codec = Codec(ap.system_id, ap.component_id)
         self.load_codec = Codec(ap.system_id, ap.load_component_id)
+        vehicle_codec, load_codec = self.vehicle_codec, self.load_codec  # the telemetry's packers
+        self._pack_local_position = FramePacker(vehicle_codec, MAV.MAVLink_local_position_ned_message)
+        self._pack_attitude = FramePacker(vehicle_codec, MAV.MAVLink_attitude_quaternion_message, ZERO_OFFSET_Q)
+        self._pack_euler = FramePacker(vehicle_codec, MAV.MAVLink_attitude_message)
+        self._pack_rotors = FramePacker(vehicle_codec, MAV.MAVLink_actuator_output_status_message)
+        self._pack_vehicle_odometry = FramePacker(vehicle_codec, ODOMETRY, ODOMETRY_CONSTANT)
+        self._pack_load_odometry = FramePacker(load_codec, ODOMETRY, ODOMETRY_CONSTANT)
+        self._pack_winch = FramePacker(load_codec, MAV.MAVLink_winch_status_message, WINCH_CONSTANT)
         self.plant, self.wind = plant, wind
         self.home_ned = frames.enu_to_ned(plant.vehicle_position_m)
         self.yaw_ned = frames.yaw_enu_to_ned(math.radians(mission.vehicle.yaw_deg))
@@ -196,10 +200,12 @@ class Autopilot:
         self.t0_k: int | None = None            # step of t = 0 (the first armed OFFBOARD)
         self.frozen = False                      # disarmed in flight
         self.command = Command()
+        self._flown: tuple[Command, Demand] | None = None   # the setpoint's demand, and the command it is of
         self.hold_ned: np.ndarray | None = None  # hold/land reference position
         self.setpoint_times_us: deque[int] = deque(maxlen=2)
         self.setpoint_stamp_ms = -1              # time_boot_ms of the latest valid setpoint
         self.telemetry_stamp_ms = -1             # time_boot_ms of the latest vehicle telemetry sent
+        self._stamp_us = self._stamp_ms = 0      # the boot time the telemetry builders stamp (see _stamp)
         self.failsafe: str | None = None
         self.accepted_setpoints = 0
         self._refusals: dict[str, int] = {}      # reason -> boot us of its last STATUSTEXT (rate limit)
@@ -302,13 +308,31 @@ class Autopilot:
         the system ids served (``link.system_id`` and ``security.command_system_ids``); others are counted."""
         kind = msg.get_type()
         if kind in CONTROL_MESSAGES and msg.get_srcSystem() not in self._served:
-            self.untrusted_commands += 1
-            self._refuse("sender", f"refused: system {msg.get_srcSystem()} is not served")
+            self._untrusted(msg.get_srcSystem())
             return self.drain()
         handler = self._handlers.get(kind)
         if handler is not None:
             handler(msg)
         return self.drain()
+
+    def handle_frame(self, fast: FastType, data: bytes, start: int, end: int, mlen: int, incompat: int,
+                     signed: bool) -> list[bytes]:
+        """:meth:`handle` of the checked frame data[start:end] (:func:`offboard.kernel.mavlink.codec.scan_fast`'s
+        type, payload length and incompatibility flags; ``signed``: the parser has a key): a SET_ATTITUDE_TARGET,
+        every lockstep step's setpoint, is taken straight from its payload's values, any other message is decoded
+        first. The same frames and the same state as :meth:`handle` of the decoded message."""
+        if fast.msg_id != MAV.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            return self.handle(fast.decode(bytearray(data[start:end]), mlen, incompat, signed))
+        source = data[start + 5]
+        if source in self._served:
+            self._attitude_target(fast.values(data, start, mlen))
+        else:
+            self._untrusted(source)
+        return self.drain()
+
+    def _untrusted(self, system: int) -> None:
+        self.untrusted_commands += 1
+        self._refuse("sender", f"refused: system {system} is not served")
 
     def _for_vehicle(self, target_system: int, target_component: int) -> bool:
         return target_system in self._vehicle_systems and target_component in self._vehicle_components
@@ -454,6 +478,7 @@ class Autopilot:
             self._ack(msg, MAV.MAV_RESULT_UNSUPPORTED, to_load)
             return
         self._ack(msg, MAV.MAV_RESULT_ACCEPTED, to_load)
+        self._stamp()
         self._out.append(build())
 
     # ---- setpoints -------------------------------------------------------------------------------------------
@@ -472,45 +497,53 @@ class Autopilot:
         self.setpoint_stamp_ms = max(self.setpoint_stamp_ms, time_boot_ms)
 
     def _on_attitude_target(self, msg: MAV.MAVLink_message) -> None:
-        if not self._for_vehicle(msg.target_system, msg.target_component):
+        """A SET_ATTITUDE_TARGET message object: its fields as floats, in wire order (thrust_body zero if the
+        message has none)."""
+        q, thrust_body = msg.q, getattr(msg, "thrust_body", (0.0, 0.0, 0.0))
+        self._attitude_target((msg.time_boot_ms, float(q[0]), float(q[1]), float(q[2]), float(q[3]),
+                               float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate),
+                               float(msg.thrust), msg.target_system, msg.target_component, msg.type_mask,
+                               float(thrust_body[0]), float(thrust_body[1]), float(thrust_body[2])))
+
+    def _attitude_target(self, values: Sequence[Any]) -> None:
+        """SET_ATTITUDE_TARGET from its payload's values (wire order, q flattened, thrust_body last:
+        :meth:`offboard.kernel.mavlink.codec.FastType.values`): checked, then accepted or refused."""
+        (time_boot_ms, qw, qx, qy, qz, roll, pitch, yaw, thrust, target_system, target_component, mask,
+         tx, ty, tz) = values
+        if target_system not in self._vehicle_systems or target_component not in self._vehicle_components:
             return
-        mask = msg.type_mask
-        rates_only = bool(mask & MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+        rates_only = mask & MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE != 0
         if rates_only and not self.vehicle.takes_rates:
             self._refuse("rates", "attitude setpoint refused: attitude ignored")
             return
-        q = msg.q
-        qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
         norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if not rates_only and not 0.5 <= norm < math.inf:  # not finite (or |q| beyond 1e154), or far from unit
             self._refuse("q", "attitude setpoint refused: bad quaternion")
             return
-        if mask & px4.THRUST_BODY_SET:
-            x, y, z = getattr(msg, "thrust_body", (0.0, 0.0, 0.0))
-            x, y, z = float(x), float(y), float(z)
-        else:
-            x, y, z = 0.0, 0.0, -float(msg.thrust)
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        x, y, z = (tx, ty, tz) if mask & px4.THRUST_BODY_SET else (0.0, 0.0, -thrust)
+        isfinite = math.isfinite
+        if not (isfinite(x) and isfinite(y) and isfinite(z)):
             self._refuse("thrust", "attitude setpoint refused: thrust not finite")
             return
         if max(abs(x), abs(y), abs(z)) > 1.0 + THRUST_SLACK:
             self._refuse("thrust_range", "attitude setpoint refused: thrust beyond -1..1")
             return
-        rates = _body_rates(msg)
-        roll, pitch, yaw = rates
-        if _too_fast(roll) or _too_fast(pitch) or _too_fast(yaw):
+        roll_ignored, pitch_ignored, yaw_ignored = RATE_IGNORE_BITS  # the ignored axes' rates are zero
+        roll, pitch, yaw = (0.0 if mask & roll_ignored else roll, 0.0 if mask & pitch_ignored else pitch,
+                            0.0 if mask & yaw_ignored else yaw)
+        if (abs(roll) > MAX_BODY_RATE_RAD_S or abs(pitch) > MAX_BODY_RATE_RAD_S or abs(yaw) > MAX_BODY_RATE_RAD_S) \
+                and (_too_fast(roll) or _too_fast(pitch) or _too_fast(yaw)):
             self._refuse("rates_range", f"setpoint refused: body rate above {MAX_BODY_RATE_RAD_S:g} rad/s")
             return
         thrust_body = _clipped(x, y, z)
         if rates_only:  # a quadrotor's rate loop: the body rates and the thrust
-            if not all(map(math.isfinite, rates)):
+            if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw)):
                 self._refuse("rates_finite", "rates setpoint refused: rates not finite")
                 return
-            self._accept(Command(rates_frd_rad_s=np.array(rates), thrust_body=thrust_body), msg.time_boot_ms)
+            self._accept(Command(rates_frd_rad_s=(roll, pitch, yaw), thrust_body=thrust_body), time_boot_ms)
             return
-        yaw_rate = yaw if math.isfinite(yaw) else 0.0
-        self._accept(Command(q_wxyz=np.array([qw / norm, qx / norm, qy / norm, qz / norm]), thrust_body=thrust_body,
-                             yaw_rate_rad_s=yaw_rate), msg.time_boot_ms)
+        self._accept(Command(q_wxyz=(qw / norm, qx / norm, qy / norm, qz / norm), thrust_body=thrust_body,
+                             yaw_rate_rad_s=yaw if isfinite(yaw) else 0.0), time_boot_ms)
 
     def _on_position_target(self, msg: MAV.MAVLink_message) -> None:
         if not self._for_vehicle(msg.target_system, msg.target_component):
@@ -557,10 +590,11 @@ class Autopilot:
     # ---- one step ------------------------------------------------------------------------------------------
     def tick(self) -> list[bytes]:
         """Advance the clock one step (the physics too, once flying); return the frames due at the new time."""
-        if self.flying:
+        k, t0_k = self.k, self.t0_k
+        if t0_k is not None and k >= t0_k and not self.frozen:  # flying, at t = (k - t0_k) dt
             self._check_offboard_loss()
             demand = self._demand()
-            w_load, w_vehicle = self.wind.forces(self.time_s)
+            w_load, w_vehicle = self.wind.forces((k - t0_k) * self.dt)
             try:
                 self.vehicle.step(self.dt, demand, self.plant, w_load, w_vehicle)
             except PlantError as exc:  # the emulated world cannot go on: freeze it, as a crash would, and say why
@@ -585,13 +619,19 @@ class Autopilot:
             self.statustext(f"failsafe: setpoints lost, {action}", MAV.MAV_SEVERITY_CRITICAL)
 
     def _demand(self) -> Demand:
-        """What the current mode and setpoint ask of the vehicle (the hold controller reads the state now)."""
+        """What the current mode and setpoint ask of the vehicle (the hold controller reads the state now); an
+        attitude or rates setpoint's demand is made once per setpoint."""
         cmd = self.command
         if self.mode == MODE_OFFBOARD and cmd.thrust_body is not None:
+            flown = self._flown
+            if flown is not None and flown[0] is cmd:
+                return flown[1]
             if cmd.q_wxyz is not None:
-                return AttitudeDemand(cmd.q_wxyz, cmd.thrust_body, cmd.yaw_rate_rad_s)
+                self._flown = cmd, AttitudeDemand(cmd.q_wxyz, cmd.thrust_body, cmd.yaw_rate_rad_s)
+                return self._flown[1]
             if cmd.rates_frd_rad_s is not None:
-                return RatesDemand(cmd.rates_frd_rad_s, cmd.thrust_body)
+                self._flown = cmd, RatesDemand(cmd.rates_frd_rad_s, cmd.thrust_body)
+                return self._flown[1]
         return ForceDemand(self._world_force_ned())
 
     def _world_force_ned(self) -> np.ndarray:
@@ -620,6 +660,7 @@ class Autopilot:
     # ---- telemetry -------------------------------------------------------------------------------------------
     def _telemetry(self) -> None:
         self._noisy = None  # a new state: the sample a request between the steps drew is the previous one's
+        self._stamp()
         if self.k % self._steps_per_s == 1 % self._steps_per_s:
             # The load's first: a ground station that keeps "the latest HEARTBEAT" (pymavlink's mavutil, so
             # MAVProxy) then reads the autopilot's, and its PX4 mode names keep working.
@@ -636,7 +677,12 @@ class Autopilot:
                     else:
                         vehicle_sent = True
         if self._complete_sample(vehicle_sent, load_sent):
-            self.telemetry_stamp_ms = self.boot_ms
+            self.telemetry_stamp_ms = self._stamp_ms
+
+    def _stamp(self) -> None:
+        """The boot time (us, ms) the telemetry builders stamp their messages with: now's."""
+        boot_us = self.k * self.step_us
+        self._stamp_us, self._stamp_ms = boot_us, boot_us // 1000
 
     def _complete_sample(self, vehicle_sent: bool, load_sent: bool) -> bool:
         """Whether this step's telemetry is a whole state sample (vehicle and load), the lockstep's unit.
@@ -689,9 +735,11 @@ class Autopilot:
         """(P, V, p, v) in NED with the plant's sensor noise, drawn once per step (shared by its messages)."""
         if self._noisy is None:
             y = self.plant.state
+            if not self._noisy_telemetry:
+                self._noisy = ([y[4], y[3], -y[5]], [y[10], y[9], -y[11]], [y[1], y[0], -y[2]], [y[7], y[6], -y[8]])
+                return self._noisy
             z_ned = [y[1], y[0], -y[2], y[4], y[3], -y[5], y[7], y[6], -y[8], y[10], y[9], -y[11]]  # p, P, v, V
-            if self._noisy_telemetry:
-                z_ned = (np.array(z_ned) + (self.rng.normal(0.0, 1.0, (4, 3)) * self._noise_sigma).ravel()).tolist()
+            z_ned = (np.array(z_ned) + (self.rng.normal(0.0, 1.0, (4, 3)) * self._noise_sigma).ravel()).tolist()
             self._noisy = (z_ned[3:6], z_ned[9:12], z_ned[0:3], z_ned[6:9])
         return self._noisy
 
@@ -705,36 +753,34 @@ class Autopilot:
 
     def _local_position(self) -> bytes:
         P, V, _, _ = self.measured()
-        return self.vehicle_codec.fast_frame(MAV.MAVLink_local_position_ned_message, self.boot_ms, *P, *V)
+        return self._pack_local_position(self._stamp_ms, *P, *V)
 
     def _attitude(self) -> bytes:
-        return self.vehicle_codec.fast_frame(MAV.MAVLink_attitude_quaternion_message, self.boot_ms,
-                                             *self.q.tolist(), *self.vehicle.rates_frd_rad_s.tolist(), 0.0, 0.0,
-                                             0.0, 0.0)
+        vehicle = self.vehicle
+        return self._pack_attitude(self._stamp_ms, *vehicle.q_values, *vehicle.rates_values)
 
     def _attitude_euler(self) -> bytes:
         """ATTITUDE: roll, pitch, yaw (z-y-x, NED) and the body rates (FRD), rad and rad/s."""
-        return self.vehicle_codec.fast_frame(MAV.MAVLink_attitude_message, self.boot_ms, *euler_rad(self.q),
-                                             *self.vehicle.rates_frd_rad_s.tolist())
+        vehicle = self.vehicle
+        return self._pack_euler(self._stamp_ms, *vehicle.euler, *vehicle.rates_values)
 
     def _rotor_thrusts(self) -> bytes:
         """ACTUATOR_OUTPUT_STATUS carrying the true rotor thrusts, N (actuator[0..3], PX4 quadx motor order)."""
         thrusts = self.vehicle.rotor_thrusts_n
         values = [] if thrusts is None else thrusts.tolist()
-        return self.vehicle_codec.fast_frame(MAV.MAVLink_actuator_output_status_message, self.boot_us, len(values),
-                                             *values, *[0.0] * (32 - len(values)))
+        return self._pack_rotors(self._stamp_us, len(values), *values, *[0.0] * (32 - len(values)))
 
     def _vehicle_odometry(self) -> bytes:
         """ODOMETRY of the vehicle: LOCAL_NED pose, velocity in BODY_FRD (the child frame)."""
         P, V, _, _ = self.measured()
-        return self.vehicle_codec.fast_frame(ODOMETRY, self.boot_us, *P, *self.q.tolist(), *self.vehicle.to_body(V),
-                                             *self.vehicle.rates_frd_rad_s.tolist(), *NAN21, *NAN21, *ODOMETRY_TAIL)
+        vehicle = self.vehicle
+        return self._pack_vehicle_odometry(self._stamp_us, *P, *vehicle.q_values, *vehicle.to_body(V),
+                                           *vehicle.rates_values)
 
     def _load_odometry(self) -> bytes:
         """The load as a point mass: identity attitude, so its body-frame velocity is its NED velocity."""
         _, _, p, v = self.measured()
-        return self.load_codec.fast_frame(ODOMETRY, self.boot_us, *p, 1.0, 0.0, 0.0, 0.0, *v, 0.0, 0.0, 0.0, *NAN21,
-                                          *NAN21, *ODOMETRY_TAIL)
+        return self._pack_load_odometry(self._stamp_us, *p, 1.0, 0.0, 0.0, 0.0, *v, 0.0, 0.0, 0.0)
 
     def _winch(self) -> bytes:
         """The true cable: distance |P - p|, its rate, and the tension (kg of force, the message's unit)."""
@@ -742,9 +788,7 @@ class Autopilot:
         rx, ry, rz = y[3] - y[0], y[4] - y[1], y[5] - y[2]
         distance = math.sqrt(rx * rx + ry * ry + rz * rz)
         speed = (rx * (y[9] - y[6]) + ry * (y[10] - y[7]) + rz * (y[11] - y[8])) / max(distance, 1e-9)
-        return self.load_codec.fast_frame(MAV.MAVLink_winch_status_message, self.boot_us, distance, speed,
-                                          self.plant.tension_n / GRAVITY_M_S2, math.nan, math.nan,
-                                          MAV.MAV_WINCH_STATUS_HEALTHY, 0)
+        return self._pack_winch(self._stamp_us, distance, speed, self.plant.tension_n / GRAVITY_M_S2)
 
     def _sys_status(self) -> MAV.MAVLink_message:
         """SYS_STATUS as PX4 fills it (see the module docstring): the present subsystems present, enabled and

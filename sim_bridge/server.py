@@ -69,11 +69,12 @@ import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from offboard.kernel.errors import BadInput
-from offboard.kernel.mavlink.codec import Codec, LinkError, parse_datagram
+from offboard.kernel.mavlink.codec import Codec, LinkError, parse_datagram, parse_rest, scan_fast
 from offboard.kernel.mavlink.endpoint import Endpoint, Port, spin_bound_s
 from offboard.kernel.mavlink.signing import key_of
 from offboard.kernel.mission import Faults, Mission
@@ -283,27 +284,48 @@ class Bridge:
 
     def _parse(self, data: bytes, parser: Codec | None = None, source: Port | None = None) -> int:
         """Handle the messages of a datagram (or stream read) from the API peer (source None) or the ground
-        station; answers go back to where the message came from. Returns how many messages were taken."""
+        station; answers go back to where the message came from. Returns how many messages were taken.
+
+        A datagram that is all fast frames (:func:`offboard.kernel.mavlink.codec.scan_fast`: every lockstep
+        answer) is handled frame by frame (:meth:`sim_bridge.autopilot.Autopilot.handle_frame`: the setpoint
+        straight from its payload's values); anything else as pymavlink and the fast decoder parse it
+        (:func:`offboard.kernel.mavlink.codec.parse_datagram`): the same messages, counts and parser state."""
         port = source or self.api
         stats = self.stats if source is None else self.gcs_stats
-        parsed = parse_datagram(parser or port.parser, data, stream=port.endpoint.stream)
-        stats.drops += parsed.drops
-        stats.unauthenticated += parsed.unauthenticated
+        codec = parser or port.parser
         autopilot = self.autopilot
-        for msg in parsed.messages:
-            stats.rx += 1
-            accepted, waiting = autopilot.accepted_setpoints, autopilot.t0_k is None
-            frames = autopilot.handle(msg)
-            if frames:
-                self._answer_to(source, frames)
-            if autopilot.accepted_setpoints != accepted:
-                self._free_running = False
-            if waiting and autopilot.t0_k is not None:  # this command started the flight: t = 0 is next
-                self._start_ack = [f for f in frames if _msg_id(f) == COMMAND_ACK_ID]
-                self._start_ack_left = START_ACK_REPEATS
+        scanned, start = scan_fast(codec, data)
+        signed = codec.signing.secret_key is not None
+        if scanned and start == len(data):
+            for fast, begin, end, mlen, incompat in scanned:
+                self._took(source, stats, autopilot.handle_frame, fast, data, begin, end, mlen, incompat, signed)
+            taken = len(scanned)
+        else:
+            quick = [fast.decode(bytearray(data[begin:end]), mlen, incompat, signed)
+                     for fast, begin, end, mlen, incompat in scanned]
+            parsed = parse_rest(codec, data, quick, start, stream=port.endpoint.stream)
+            stats.drops += parsed.drops
+            stats.unauthenticated += parsed.unauthenticated
+            for msg in parsed.messages:
+                self._took(source, stats, autopilot.handle, msg)
+            taken = len(parsed.messages)
         if self._answer is not None and not self._answer.done() and not autopilot.awaiting_setpoint():
             self._answer.set_result(True)
-        return len(parsed.messages)
+        return taken
+
+    def _took(self, source: Port | None, stats: BridgeStats, handle: Callable[..., list[bytes]], *message: Any) -> None:
+        """One message received: handle(*message) by the autopilot, its answers sent, the lockstep's state kept."""
+        autopilot = self.autopilot
+        stats.rx += 1
+        accepted, waiting = autopilot.accepted_setpoints, autopilot.t0_k is None
+        frames = handle(*message)
+        if frames:
+            self._answer_to(source, frames)
+        if autopilot.accepted_setpoints != accepted:
+            self._free_running = False
+        if waiting and autopilot.t0_k is not None:  # this command started the flight: t = 0 is next
+            self._start_ack = [f for f in frames if _msg_id(f) == COMMAND_ACK_ID]
+            self._start_ack_left = START_ACK_REPEATS
 
     # ---- clock -----------------------------------------------------------------------------------------------
     def step(self) -> None:

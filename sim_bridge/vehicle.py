@@ -59,6 +59,7 @@ zero; MPC_TILTMAX_AIR (45 deg) caps the tilt of what is asked for.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from typing import Protocol, Sequence
 
@@ -75,6 +76,8 @@ from sim_bridge import quadrotor as qr
 from sim_bridge.plant import Plant, PlantError
 
 Array = NDArray[np.float64]
+Floats = Array | Sequence[float]   # a demand's vector: an array, or plain floats (the autopilot's setpoints)
+_QUATERNION_BYTES = struct.Struct("<4d")  # an attitude's bits: the key of what is computed once per attitude
 RATE_LOOP_HZ = 1000.0  # PX4's rate loop and allocator, emulated: sub-steps of the bridge's step
 KINDS = ("fully_actuated", "quadrotor")
 
@@ -87,8 +90,8 @@ KINDS = ("fully_actuated", "quadrotor")
 class AttitudeDemand:
     """An attitude (FRD -> NED quaternion) and a normalised body thrust (FRD); a yaw-rate feed-forward (rad/s)."""
 
-    q_wxyz: Array
-    thrust_body: Array
+    q_wxyz: Floats
+    thrust_body: Floats
     yaw_rate_rad_s: float = 0.0
 
 
@@ -96,8 +99,8 @@ class AttitudeDemand:
 class RatesDemand:
     """Body rates (FRD, rad/s) and a normalised body thrust: straight into the rate loop (a quadrotor only)."""
 
-    rates_frd_rad_s: Array
-    thrust_body: Array
+    rates_frd_rad_s: Floats
+    thrust_body: Floats
 
 
 @dataclass(slots=True)
@@ -129,6 +132,21 @@ class Vehicle(Protocol):
     @property
     def rates_frd_rad_s(self) -> Array:
         """Body rates, FRD, rad/s."""
+        ...
+
+    @property
+    def q_values(self) -> list[float]:
+        """:attr:`q` as floats (the telemetry's, packed every step without an array)."""
+        ...
+
+    @property
+    def rates_values(self) -> list[float]:
+        """:attr:`rates_frd_rad_s` as floats (read-only)."""
+        ...
+
+    @property
+    def euler(self) -> tuple[float, float, float]:
+        """:func:`euler_rad` of :attr:`q`."""
         ...
 
     @property
@@ -184,9 +202,10 @@ def _rotation_rows(q: Sequence[float]) -> tuple[float, ...]:
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
 
 
-def euler_rad(q_wxyz: Array) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) of an FRD -> NED quaternion, Tait-Bryan z-y-x (MAVLink's ATTITUDE, PX4's Eulerf)."""
-    w, x, y, z = np.asarray(q_wxyz, dtype=float).tolist()
+def euler_rad(q_wxyz: Array | Sequence[float]) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of an FRD -> NED quaternion (an array, or floats), Tait-Bryan z-y-x (MAVLink's
+    ATTITUDE, PX4's Eulerf)."""
+    w, x, y, z = np.asarray(q_wxyz, dtype=float).tolist() if isinstance(q_wxyz, np.ndarray) else q_wxyz
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
@@ -204,19 +223,33 @@ class FullyActuated:
 
     def __init__(self, mission: Mission) -> None:
         self._yaw_ned = frames.yaw_enu_to_ned(math.radians(mission.vehicle.yaw_deg))
-        self._q = setpoints.level_attitude(mission.vehicle.yaw_deg)
+        self._q: Array | None = setpoints.level_attitude(mission.vehicle.yaw_deg)  # None: made from _q_list when read
         self._tau = mission.plant.attitude_time_constant_s
         self._max_thrust = [float(v) for v in mission.vehicle.max_thrust_n]
         self._max_thrust_z = mission.vehicle.max_thrust_n[2]
-        self._q_list = self._q.tolist()
+        self._q_list: list[float] = self._q.tolist()
         self._rows = _rotation_rows(self._q_list)
         self._rotation: Array | None = None
         self._rates: Array | None = np.zeros(3)
-        self._turn: tuple[list[float], float] = (self._q_list, 1.0)  # the last step's start attitude and dt
+        self._rates_list: list[float] | None = [0.0, 0.0, 0.0]
+        self._q_bits = _QUATERNION_BYTES.pack(*self._q_list)
+        # The last step's start attitude, its bytes and dt; the turn whose mean rate was computed last, and the rate
+        # (a held attitude turns the same way each step: its rate is computed once).
+        self._turn: tuple[list[float], bytes, float] = (self._q_list, self._q_bits, 1.0)
+        self._last_turn: tuple[bytes, bytes, float] | None = None
+        self._last_rates = self._rates_list
+        self._euler_of: bytes | None = None  # the attitude (its bytes) whose Euler angles are in _euler
+        self._euler = (0.0, 0.0, 0.0)
 
     @property
     def q(self) -> Array:
+        if self._q is None:
+            self._q = np.array(self._q_list)
         return self._q
+
+    @property
+    def q_values(self) -> list[float]:
+        return self._q_list
 
     @property
     def rotation(self) -> Array:
@@ -225,12 +258,29 @@ class FullyActuated:
         return self._rotation
 
     @property
-    def rates_frd_rad_s(self) -> Array:
+    def rates_values(self) -> list[float]:
         """The mean body rate of the last step (the attitude response is a rotation about one axis per step);
         computed when first read after the step."""
+        if self._rates_list is None:
+            previous, previous_bits, dt = self._turn
+            turn = (previous_bits, self._q_bits, dt)
+            if turn != self._last_turn:  # the same bytes: the same rate
+                self._last_turn, self._last_rates = turn, mean_body_rates(previous, self._q_list, dt)
+            self._rates_list = self._last_rates
+        return self._rates_list
+
+    @property
+    def euler(self) -> tuple[float, float, float]:
+        """Computed once per attitude (a held one keeps its angles)."""
+        if self._euler_of != self._q_bits:
+            self._euler, self._euler_of = euler_rad(self._q_list), self._q_bits
+        return self._euler
+
+    @property
+    def rates_frd_rad_s(self) -> Array:
+        """:attr:`rates_values` as an array."""
         if self._rates is None:
-            previous, dt = self._turn
-            self._rates = np.array(mean_body_rates(previous, self._q_list, dt))
+            self._rates = np.array(self.rates_values)
         return self._rates
 
     def to_body(self, vector_ned: Sequence[float]) -> list[float]:
@@ -247,16 +297,22 @@ class FullyActuated:
             thrust_body = np.array([0.0, 0.0, -np.linalg.norm(force_ned) / self._max_thrust_z])
         else:  # the autopilot refuses rates-only setpoints for this vehicle
             raise TypeError("a fully actuated vehicle takes no rates-only demand")
-        previous = self._q_list
-        self._q = q_sp.copy() if self._tau <= 0 else slerp(self._q, q_sp, 1.0 - math.exp(-dt / self._tau))
-        q = self._q_list = self._q.tolist()
-        self._turn, self._rates = (previous, dt), None
+        previous, previous_bits = self._q_list, self._q_bits
+        if self._tau <= 0:  # at once: the setpoint itself
+            q = q_sp.tolist() if isinstance(q_sp, np.ndarray) else list(q_sp)
+            self._q = None
+        else:
+            self._q = slerp(self.q, np.asarray(q_sp, dtype=float), 1.0 - math.exp(-dt / self._tau))
+            q = self._q.tolist()
+        self._q_list, self._q_bits = q, _QUATERNION_BYTES.pack(*q)
+        self._turn, self._rates, self._rates_list = (previous, previous_bits, dt), None, None
         if q != previous:  # a held attitude (the thrust_body output's level one) keeps its rotation
             self._rows = _rotation_rows(q)  # also rotates the odometry's velocity
             self._rotation = None
         r = self._rows
         # setpoints.thrust_body_to_force_ned, then NED -> ENU, on plain floats
-        (tx, ty, tz), (lx, ly, lz) = thrust_body.tolist(), self._max_thrust
+        tx, ty, tz = thrust_body.tolist() if isinstance(thrust_body, np.ndarray) else thrust_body
+        lx, ly, lz = self._max_thrust
         x, y, z = tx * lx, ty * ly, tz * lz
         north, east = r[0] * x + r[1] * y + r[2] * z, r[3] * x + r[4] * y + r[5] * z
         plant.step(dt, [east, north, -(r[6] * x + r[7] * y + r[8] * z)], wind_load_n, wind_vehicle_n)
@@ -330,6 +386,18 @@ class Quadrotor:
     def rates_frd_rad_s(self) -> Array:
         return self.state.rates_frd_rad_s
 
+    @property
+    def q_values(self) -> list[float]:
+        return self.state.q_frd_to_ned.tolist()
+
+    @property
+    def rates_values(self) -> list[float]:
+        return self.state.rates_frd_rad_s.tolist()
+
+    @property
+    def euler(self) -> tuple[float, float, float]:
+        return euler_rad(self.state.q_frd_to_ned)
+
     def to_body(self, vector_ned: Sequence[float]) -> list[float]:
         """A NED vector in body FRD axes."""
         return (self.rotation.T @ np.asarray(vector_ned, dtype=float)).tolist()
@@ -352,7 +420,7 @@ class Quadrotor:
         collective = min(max(-float(demand.thrust_body[2]), 0.0), 1.0)
         if isinstance(demand, RatesDemand):
             return np.asarray(demand.rates_frd_rad_s, dtype=float), None, collective, 0.0
-        return None, demand.q_wxyz, collective, demand.yaw_rate_rad_s
+        return None, np.asarray(demand.q_wxyz, dtype=float), collective, demand.yaw_rate_rad_s
 
     def _mean_force_ned(self, q0: Array, q1: Array, thrusts0: Array, target: Array, h: float) -> Array:
         """The mean world thrust force (NED, N) over a sub-step of h seconds from attitude q0 to q1.

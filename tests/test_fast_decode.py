@@ -157,6 +157,29 @@ def test_values_are_the_decoded_messages_fields(fast: codec.FastType, data: st.D
         assert repr(named) == repr({name: getattr(msg, name) for name in msg.get_fieldnames()})
 
 
+@pytest.mark.parametrize("fast", [f for f in FAST if f.extension is None], ids=lambda f: f.cls.__name__)
+@pytest.mark.parametrize("signed", [False, True])
+@EXAMPLES
+@given(data=st.data(), seq=st.integers(0, 255))
+def test_frame_packers_send_pymavlinks_bytes(fast: codec.FastType, signed: bool, data: st.DataObject,
+                                             seq: int) -> None:
+    """A FramePacker's frames (the leading values packed each time, the rest a constant tail) are pymavlink's bytes
+    of the message, twice as the sequence number moves on (and wraps); with signing enabled after the packer was
+    made, signed as fast_frame signs them."""
+    msg = data.draw(messages(fast))
+    values = fast.fields_of(msg)
+    lead = data.draw(st.integers(0, len(values)))
+    key = KEY if signed else None
+    c = sender(1, 1, None, seq)
+    packer = codec.FramePacker(c, fast.cls, values[lead:])
+    if key is not None:
+        c.enable_signing(key, link_id=3, timestamp=5_000)
+    for _ in range(2):
+        expected = reference_frame(msg, c, key)
+        assert packer(*values[:lead]) == expected
+    assert c.seq == (seq + 2) % 256
+
+
 def test_a_message_whose_fields_do_not_pack_fails_as_pymavlink_fails() -> None:
     short = stock.MAVLink_attitude_quaternion_message(1, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0, 1.0])
     with pytest.raises(IndexError):

@@ -13,12 +13,16 @@ incompatibility flag, a fast type, whole, its CRC right, and with signing on, si
 own :meth:`Codec.check_signature` (SHA-256, cheap); anything else (MAVLink 1, another message, a bad CRC, a
 frame cut short, a signature refused) ends the fast prefix, and pymavlink parses the rest of the datagram as it
 always did, so what it refuses and counts is unchanged (tests/test_fast_decode.py compares the two).
+
+Telemetry packed from its values every step (the bridge's) goes through a :class:`FramePacker` per message type:
+the bytes of :meth:`Codec.fast_frame`, with the payload's constant part and the headers packed once.
 """
 
 from __future__ import annotations
 
 import hashlib
 import operator
+import re
 import struct
 import time
 from collections.abc import Iterable, Sequence
@@ -361,6 +365,53 @@ FAST_TYPES: dict[int, FastType] = {fast.msg_id: fast for fast in (
     FastType(mavlink.MAVLink_set_position_target_local_ned_message))}
 _ENCODERS: dict[type, FastType] = {fast.cls: fast for fast in FAST_TYPES.values()}
 _ENCODERS[mavlink.MAVLink_set_attitude_target_message] = FastType(mavlink.MAVLink_set_attitude_target_message)
+
+
+_STRUCT_CODE = re.compile(r"(\d*)([a-zA-Z?])")
+
+
+class FramePacker:
+    """The frames of one generated message type (its ``unpacker`` packs the whole payload: not
+    :class:`SetAttitudeTargetThrustBody`) from one codec, packed from the payload's leading values: byte for byte
+    :meth:`Codec.fast_frame` of those values followed by the constant ``tail`` (the rest of the payload in wire
+    order, arrays flattened), the codec's sequence number advanced alike, for telemetry sent every step.
+
+    The tail is packed once, and so is, per payload length (what MAVLink 2's truncation of the trailing zeros
+    leaves) and sequence number, the header and the CRC register after it: a frame is one struct pack of the
+    leading values and the CRC of its payload. A codec that signs (signing may be enabled after the packer is
+    made), or pymavlink without its native CRC, takes :meth:`Codec.fast_frame` itself.
+    """
+
+    def __init__(self, codec: Codec, msg_type: type[mavlink.MAVLink_message], tail: Sequence[Any] = ()) -> None:
+        codes = [code for count, letter in _STRUCT_CODE.findall(msg_type.unpacker.format[1:])
+                 for code in [letter] * int(count or 1)]
+        assert "s" not in codes, "strings are left to pymavlink"
+        lead = len(codes) - len(tail)
+        self.codec, self.msg_type, self.tail = codec, msg_type, tuple(tail)
+        self.pack = struct.Struct("<" + "".join(codes[:lead])).pack
+        self.packed_tail = struct.pack("<" + "".join(codes[lead:]), *tail)
+        msg_id = int(msg_type.id)
+        self.ids = bytes((codec.srcSystem, codec.srcComponent, msg_id & 0xFF, (msg_id >> 8) & 0xFF, msg_id >> 16))
+        self.extra = _EXTRA[msg_type.crc_extra]
+        self.headers: dict[int, list[tuple[bytes, int]]] = {}  # payload length -> per sequence number
+
+    def _headers(self, length: int) -> list[tuple[bytes, int]]:
+        """The frame's start (marker and header) for each sequence number, and the CRC register after the header."""
+        assert _MCRF4XX is not None, "the native CRC (see __call__)"
+        headers = [bytes((length, 0, 0, seq)) + self.ids for seq in range(256)]
+        self.headers[length] = [(b"\xfd" + header, _MCRF4XX(header, 0xFFFF)) for header in headers]
+        return self.headers[length]
+
+    def __call__(self, *lead: Any) -> bytes:
+        """The frame of the payload (lead, tail), with the codec's next sequence number."""
+        codec = self.codec
+        if _MCRF4XX is None or codec.signing.sign_outgoing:
+            return codec.fast_frame(self.msg_type, *lead, *self.tail)
+        payload = (self.pack(*lead) + self.packed_tail).rstrip(b"\x00") or b"\x00"
+        seq = codec.seq
+        codec.seq = (seq + 1) % 256
+        header, register = (self.headers.get(len(payload)) or self._headers(len(payload)))[seq]
+        return header + payload + _CRC.pack(_MCRF4XX(self.extra, _MCRF4XX(payload, register)))
 
 
 Scanned = tuple[FastType, int, int, int, int]   # a checked frame: its type, start, end, payload length, incompat
