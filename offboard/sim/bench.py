@@ -8,8 +8,8 @@ the median and the 99th percentile over many calls after a warm-up; whole runs a
   the estimators' step) along the baseline's own closed loop;
 - the law alone: u_cl of (82) and xi' through the compiled function's buffers;
 - a plant step: the bridge's taut plant (4)-(5) over one telemetry period, holding a hover force;
-- a bridge step: the emulated autopilot's work in lockstep, sans-IO: parse and handle the answering setpoint's
-  bytes, then step vehicle and plant and pack the telemetry;
+- a bridge step: the emulated autopilot's work in lockstep, sans-IO: take the answering setpoint from its bytes
+  as the bridge's server does, then step vehicle and plant and pack the telemetry;
 - a log record: ``FlightLog.record`` of one control period;
 - ``sim`` (continuous) and ``sim --rate 250`` of the mission, and lockstep ``fly --sitl`` of it as whole
   processes (real-time factor = flight seconds / wall seconds), with their peak memory;
@@ -43,7 +43,7 @@ from offboard.control.period import ControlPeriod
 from offboard.kernel import mission as mission_mod
 from offboard.kernel import trajectory
 from offboard.kernel.mavlink import setpoints
-from offboard.kernel.mavlink.codec import Codec, parse_datagram
+from offboard.kernel.mavlink.codec import Codec, parse_datagram, scan_fast
 from offboard.log.schema import LinkHealth, LogSample
 from offboard.log.writer import FlightLog
 from offboard.sim import closed_loop, comparison
@@ -129,6 +129,13 @@ def bridge_step(m: mission_mod.Mission, calls: int) -> Figure:
         return peer.frame(msg)
 
     def handle(data: bytes) -> None:
+        """As the bridge's server takes a datagram (sim_bridge.server.Bridge._parse): one of fast frames only (every
+        lockstep answer) frame by frame from the bytes, anything else decoded."""
+        scanned, start = scan_fast(parser, data)
+        if scanned and start == len(data):
+            for fast, begin, end, mlen, incompat in scanned:
+                ap.handle_frame(fast, data, begin, end, mlen, incompat, False)
+            return
         for msg in parse_datagram(parser, data).messages:
             ap.handle(msg)
 
