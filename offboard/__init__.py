@@ -4,9 +4,22 @@ The control law is the dynamic backstepping controller of "Aerial slung-load pos
 unknown wind forces"; equation numbers in docstrings refer to that paper.
 """
 
-from importlib import metadata as _metadata
+from functools import cache
 
-try:  # the installed distribution's own version (a wheel's, or an editable checkout's)
-    __version__ = _metadata.version("slungload")
-except _metadata.PackageNotFoundError:  # run from a source tree that was never installed
-    __version__ = "0+unknown"
+
+@cache
+def version() -> str:
+    """The installed distribution's own version (a wheel's, or an editable checkout's); "0+unknown" for a source
+    tree that was never installed. Looked up when asked (importlib.metadata costs a command tens of ms)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("slungload")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def __getattr__(name: str) -> str:
+    if name == "__version__":
+        return version()
+    raise AttributeError(f"module 'offboard' has no attribute {name!r}")

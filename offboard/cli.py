@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn, Sequence, TypeVar
 
-from offboard import __version__, console
+from offboard import console, version
 from offboard.kernel.errors import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_FAILSAFE, EXIT_OK, BadInput, SlungloadError
 
 if TYPE_CHECKING:  # each command imports what it uses, when it runs (start-up: see docs/interface.md)
@@ -391,10 +391,19 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress display")
 
 
+class _Version(argparse.Action):
+    """``--version``: the version looked up only when asked for."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> NoReturn:
+        print(f"slungload {version()}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="slungload", description="Offboard control of a slung load under unknown wind, "
                      "after the paper's dynamic backstepping law.")
-    parser.add_argument("--version", action="version", version=f"slungload {__version__}")
+    parser.add_argument("--version", action=_Version, nargs=0, help="print the installed version and exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("missions", help="list the shipped missions (by name, for any command) with what each flies")
     p.set_defaults(run=cmd_missions)

@@ -25,11 +25,10 @@ import functools
 import math
 import struct
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Iterable, Sequence, SupportsFloat, cast
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence, SupportsFloat, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import solve_ivp
 
 from offboard.kernel.errors import SlungloadError
 from offboard.kernel.model import GRAVITY_M_S2
@@ -58,6 +57,14 @@ MAX_EVALUATIONS_PER_STEP = 200_000
 # about 1e-11.
 FIXED_STEP_ERROR_TOL = 1e-9
 
+
+
+def _solve_ivp(*args: Any, **kwargs: Any) -> Any:
+    """scipy's solve_ivp, imported where the event path first needs it: importing scipy.integrate takes about half a
+    second, and the taut flight of every step is the compiled step's."""
+    from scipy.integrate import solve_ivp
+
+    return solve_ivp(*args, **kwargs)
 
 class PlantError(SlungloadError, ValueError):
     """A parameter, state or input the plant cannot represent."""
@@ -574,7 +581,7 @@ class Plant:
                 y, just_switched = self._transition(t, y), self._slack
         else:
             rhs = self._free_rhs if self._slack else self._taut_rhs
-            sol = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol,
+            sol = _solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol,
                             atol=self.params.atol)
             y = sol.y[:, -1].tolist()
             if self._slack:
@@ -587,8 +594,8 @@ class Plant:
             return self._free_flight(t, t1, y)
         rhs, event = (self._free_rhs, self._reach_event()) if self._slack else (self._taut_rhs,
                                                                                  self._slack_event())
-        sol = solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol,
-                        atol=self.params.atol, max_step=max_step, events=None if self._rigid else event)
+        sol = _solve_ivp(rhs, (t, t1), np.array(y), method="DOP853", rtol=self.params.rtol,
+                         atol=self.params.atol, max_step=max_step, events=None if self._rigid else event)
         if sol.status < 0:
             raise PlantError(f"the ODE solver failed at t = {t:.6f} s: {sol.message}")
         if sol.status == 1:

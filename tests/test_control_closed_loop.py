@@ -248,7 +248,7 @@ def test_integrate_is_solve_ivp_step_for_step(method: str, rng: np.random.Genera
 
         want = _solve_ivp_reference(fun, jacobian, y0, 20.0, t_eval, event, method, rtol, 1e-10)
         extra = {} if jacobian is None else {"jac": jacobian}
-        solver = closed_loop.SOLVERS[method](fun, 0.0, y0, 20.0, rtol=rtol, atol=1e-10, **extra)
+        solver = closed_loop.solver_class(method)(fun, 0.0, y0, 20.0, rtol=rtol, atol=1e-10, **extra)
         got = closed_loop.integrate(solver, t_eval, event)
         np.testing.assert_array_equal(got.t, want.t)
         np.testing.assert_array_equal(got.y, want.y.T)

@@ -22,7 +22,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
-from offboard import __version__
+from offboard import version
 from offboard.log.mcapfile import MAGIC
 from offboard.log.schema import FAILSAFE_PREFIX, Columns, LogError
 from offboard.log.writer import DEFAULT_CHUNK_SIZE, INDEX_TYPES
@@ -161,7 +161,7 @@ def recover(src: str | Path, dst: str | Path, *, chunk_size: int = DEFAULT_CHUNK
     found = read_stream(src)
     with open(dst, "wb") as out:
         writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD, index_types=INDEX_TYPES)
-        writer.start(profile="", library=f"slungload {__version__} recover")
+        writer.start(profile="", library=f"slungload {version()} recover")
         schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
                       for sid, s in sorted(found.schemas.items())}
         channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),

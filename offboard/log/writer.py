@@ -62,7 +62,6 @@ import platform
 import subprocess
 import time
 import tomllib
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Callable
@@ -71,7 +70,7 @@ import numpy as np
 from mcap.writer import IndexType
 from numpy.typing import NDArray
 
-from offboard import __version__
+from offboard import version
 from offboard.log import messages, scene
 from offboard.log.mcapfile import ChunkWriter
 from offboard.log.messages import encode
@@ -138,7 +137,9 @@ def _floats(value: Array | None) -> list[float] | None:
 
 
 def _versions() -> dict[str, str]:
-    versions = {"slungload": __version__, "python": platform.python_version()}
+    from importlib import metadata as importlib_metadata
+
+    versions = {"slungload": version(), "python": platform.python_version()}
     for name in ("numpy", "casadi", "pymavlink", "mcap"):
         try:
             versions[name] = importlib_metadata.version(name)
@@ -192,7 +193,7 @@ class FlightLog:
         self.path = path
         self._file = _DirectFile(path)
         # Chunks are finished here, after whole records, so that a crash never leaves half a control period behind.
-        self._writer = ChunkWriter(self._file, library=f"slungload {__version__}")
+        self._writer = ChunkWriter(self._file, library=f"slungload {version()}")
         self._chunk_size = chunk_size
         self._channels = {topic: self._register(topic, schema) for topic, schema in CHANNELS.items()}
         self._sequence = dict.fromkeys(CHANNELS, 0)

@@ -32,14 +32,15 @@ import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
-from scipy.integrate import BDF, DOP853, LSODA, RK23, RK45, OdeSolver, Radau
-from scipy.optimize import brentq
+
+if TYPE_CHECKING:
+    from scipy.integrate import OdeSolver
 
 from offboard.control import law
 from offboard.kernel import compiled
@@ -286,7 +287,7 @@ class ClosedLoopField:
     def solver(self, duration: float, rtol: float, atol: float, method: str) -> OdeSolver:
         """scipy's solver ``method`` over [0, duration] from y0 (with the Jacobian where the method uses one)."""
         options = {"jac": self.jacobian} if method in ("LSODA", "BDF", "Radau") else {}
-        return SOLVERS[method](self.rhs, 0.0, self.y0, duration, rtol=rtol, atol=atol, **options)
+        return solver_class(method)(self.rhs, 0.0, self.y0, duration, rtol=rtol, atol=atol, **options)
 
 
 def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress: Progress | None, rtol: float,
@@ -321,8 +322,18 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
     return _finish(run, sol.t, states, start, field.evaluations)
 
 
-SOLVERS: dict[str, type[OdeSolver]] = {"LSODA": LSODA, "BDF": BDF, "Radau": Radau, "RK45": RK45, "RK23": RK23,
-                                       "DOP853": DOP853}
+SOLVERS = ("LSODA", "BDF", "Radau", "RK45", "RK23", "DOP853")   # scipy.integrate's, by name
+
+
+def solver_class(method: str) -> type[OdeSolver]:
+    """scipy's solver class of that name (one of :data:`SOLVERS`), imported here: scipy.integrate costs a command
+    about half a second to import, and only the continuous loop needs it."""
+    import scipy.integrate
+
+    if method not in SOLVERS:
+        raise ValueError(f"unknown solver {method!r}: one of {', '.join(SOLVERS)}")
+    solver: type[OdeSolver] = getattr(scipy.integrate, method)
+    return solver
 
 
 @dataclass(frozen=True)
@@ -371,6 +382,8 @@ def integrate(solver: OdeSolver, t_eval: Array, event: Callable[[float, Array], 
             on_step(t, y)
         g_new, root = event(t, y), None
         if g_old >= 0 >= g_new:
+            from scipy.optimize import brentq   # only where an event is crossed
+
             sol = solver.dense_output()
             root = float(brentq(lambda s: event(s, sol(s)), solver.t_old, t, xtol=4 * EPS, rtol=4 * EPS))
         g_old = g_new
