@@ -282,7 +282,8 @@ def test_a_log_cut_anywhere_still_reads(tmp_path, rng):
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     counts = []
-    for end in range(8, len(data), max(1, len(data) // 211)):
+    ends = [*range(8, len(data), max(1, len(data) // 211)), *range(len(data) - 8, len(data))]  # and in the magic
+    for end in ends:
         cut.write_bytes(data[:end])
         found = read_stream(cut)
         assert not found.complete

@@ -84,7 +84,8 @@ def scan(path: str | Path) -> Iterator[tuple[int, Any]]:
     """Every schema, channel, message and metadata record of a log, front to back (over the indexes), chunk by chunk
     (each chunk's CRC checked), as (opcode, record); messages as (channel id, sequence, log time, publish time,
     data) tuples, the rest as ``mcap.records``. Raises :class:`_Cut` at the first record that is cut off or
-    damaged (what a crash leaves: every complete chunk before it was yielded); returns at the footer."""
+    damaged (what a crash leaves: every complete chunk before it was yielded); returns at the footer followed by
+    the closing magic."""
     with open(path, "rb") as stream:  # one record in memory at a time
         size = os.fstat(stream.fileno()).st_size
         if stream.read(8) != MAGIC:
@@ -106,6 +107,8 @@ def scan(path: str | Path) -> Iterator[tuple[int, Any]]:
             elif opcode == Opcode.METADATA:
                 yield opcode, _parse(Metadata, body)
             elif opcode == Opcode.FOOTER:
+                if stream.read(len(MAGIC)) != MAGIC:   # all records there, the closing magic cut off
+                    raise _Cut(f"the file ends at byte {size}, inside its closing magic")
                 return
             else:
                 yield from _inner(head + body)
