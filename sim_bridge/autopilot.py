@@ -148,11 +148,6 @@ def _clipped(x: float, y: float, z: float) -> tuple[float, float, float]:
             -1.0 if z < -1.0 else 1.0 if z > 1.0 else z)
 
 
-def _too_fast(rate: float) -> bool:
-    """A finite body rate beyond MAX_BODY_RATE_RAD_S (a non-finite one is refused, or ignored, elsewhere)."""
-    return abs(rate) > MAX_BODY_RATE_RAD_S and math.isfinite(rate)
-
-
 @dataclass
 class Command:
     """The vehicle's current setpoint: a body thrust at an attitude (thrust_body) or a world force."""
@@ -531,8 +526,9 @@ class Autopilot:
         roll_ignored, pitch_ignored, yaw_ignored = RATE_IGNORE_BITS  # the ignored axes' rates are zero
         roll, pitch, yaw = (0.0 if mask & roll_ignored else roll, 0.0 if mask & pitch_ignored else pitch,
                             0.0 if mask & yaw_ignored else yaw)
-        if (abs(roll) > MAX_BODY_RATE_RAD_S or abs(pitch) > MAX_BODY_RATE_RAD_S or abs(yaw) > MAX_BODY_RATE_RAD_S) \
-                and (_too_fast(roll) or _too_fast(pitch) or _too_fast(yaw)):
+        limit = MAX_BODY_RATE_RAD_S   # a finite rate beyond it (a non-finite one is refused, or ignored, below)
+        if (abs(roll) > limit and isfinite(roll)) or (abs(pitch) > limit and isfinite(pitch)) \
+                or (abs(yaw) > limit and isfinite(yaw)):
             self._refuse("rates_range", f"setpoint refused: body rate above {MAX_BODY_RATE_RAD_S:g} rad/s")
             return
         thrust_body = _clipped(x, y, z)
