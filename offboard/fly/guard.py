@@ -37,7 +37,7 @@ from collections.abc import Sequence
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.kernel import frames
+from offboard.kernel import attitude_loop
 from offboard.kernel.frames import Array
 from offboard.kernel.mavlink import setpoints
 from offboard.kernel.mavlink.codec import FAST_TYPES, Fields
@@ -126,8 +126,7 @@ class SetpointGuard:
         norm = float(np.linalg.norm(q_sent))
         if not math.isfinite(norm) or norm < 0.5:
             return f"the attitude sent {_fmt(q_sent)} is not a rotation"
-        up = frames.quaternion_to_matrix(q_sent / norm)[2, 2]   # cos of the body z axis's angle to NED down
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(up)))))
+        tilt = math.degrees(attitude_loop.tilt_rad(q_sent / norm))   # the tilt the law keeps within the limit
         if tilt > self.m.vehicle.max_tilt_deg:
             return f"the attitude sent tilts {tilt:.1f} deg from the vertical, above vehicle.max_tilt_deg = " \
                    f"{self.m.vehicle.max_tilt_deg:g} (force {_fmt(force_enu)} N ENU)"

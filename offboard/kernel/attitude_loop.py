@@ -48,7 +48,7 @@ TILT_BISECTIONS = 30
 def tilt_rad(q_frd_to_ned: Array) -> float:
     """The angle between the body z axis of the attitude q (FRD -> NED) and NED down: its tilt from level."""
     w, x, y, z = (float(c) for c in q_frd_to_ned)
-    cos = (1.0 - 2.0 * (x * x + y * y)) / (w * w + x * x + y * y + z * z)
+    cos = 1.0 - 2.0 * (x * x + y * y) / (w * w + x * x + y * y + z * z)
     return math.acos(max(-1.0, min(1.0, cos)))
 
 

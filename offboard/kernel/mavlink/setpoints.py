@@ -181,10 +181,19 @@ def attitude_setpoint(force_enu_n: Array, force_rate_enu_n_s: Array, command_enu
     command_ned = frames.enu_to_ned(command_enu_n)
     q = tilt_attitude(command_ned, yaw_ned)
     rates = tilt_body_rates(frames.enu_to_ned(force_enu_n), frames.enu_to_ned(force_rate_enu_n_s), yaw_ned)
-    thrust = min(1.0, max(0.0, float(np.linalg.norm(command_ned)) / max_collective_thrust_n))
+    return attitude_target(px4.ATTITUDE_RATES_THRUST_MASK, q, rates, float(np.linalg.norm(command_ned)),
+                           max_collective_thrust_n, time_boot_ms, target_system, target_component)
+
+
+def attitude_target(type_mask: int, q_wxyz: Array | Sequence[float], rates_frd_rad_s: Array | Sequence[float],
+                    collective_n: float, max_collective_thrust_n: float, time_boot_ms: int, target_system: int,
+                    target_component: int) -> mavlink.MAVLink_set_attitude_target_message:
+    """SET_ATTITUDE_TARGET of every attitude-target output: the type mask, the attitude (FRD -> NED), the body rates
+    (FRD, rad/s) and the collective thrust (N) normalised by max_collective_thrust_n, clipped to 0..1."""
+    thrust = min(1.0, max(0.0, float(collective_n) / max_collective_thrust_n))
     return mavlink.MAVLink_set_attitude_target_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, px4.ATTITUDE_RATES_THRUST_MASK,
-        [float(v) for v in q], float(rates[0]), float(rates[1]), float(rates[2]), thrust)
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, type_mask, [float(v) for v in q_wxyz],
+        float(rates_frd_rad_s[0]), float(rates_frd_rad_s[1]), float(rates_frd_rad_s[2]), thrust)
 
 
 def thrust_body_fields(force_enu_n: Array, yaw_deg: float, max_thrust_n: Sequence[float], time_boot_ms: int,
@@ -328,10 +337,8 @@ def inverted_attitude_setpoint(q_sp_wxyz: Array, collective_n: float, max_collec
                                target_component: int) -> mavlink.MAVLink_set_attitude_target_message:
     """SET_ATTITUDE_TARGET (mask 7, body rates ignored): the attitude q_sp (FRD -> NED) and the collective thrust
     normalised by max_collective_thrust_n (clipped to 0..1); the rate fields are zero (unused)."""
-    thrust = min(1.0, max(0.0, float(collective_n) / max_collective_thrust_n))
-    return mavlink.MAVLink_set_attitude_target_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_THRUST_MASK,
-        [float(v) for v in q_sp_wxyz], 0.0, 0.0, 0.0, thrust)
+    return attitude_target(ATTITUDE_THRUST_MASK, q_sp_wxyz, (0.0, 0.0, 0.0), collective_n, max_collective_thrust_n,
+                           time_boot_ms, target_system, target_component)
 
 
 @dataclass(frozen=True)
@@ -367,11 +374,8 @@ def rates_setpoint(rates_frd_rad_s: Array, collective_n: float, max_collective_t
                    target_system: int, target_component: int) -> mavlink.MAVLink_set_attitude_target_message:
     """SET_ATTITUDE_TARGET (mask 128, attitude ignored): body rates (FRD, rad/s) and the collective thrust
     normalised by max_collective_thrust_n (clipped to 0..1); the quaternion field is the identity (unused)."""
-    thrust = min(1.0, max(0.0, float(collective_n) / max_collective_thrust_n))
-    rates = np.asarray(rates_frd_rad_s, dtype=float)
-    return mavlink.MAVLink_set_attitude_target_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, RATES_THRUST_MASK, [1.0, 0.0, 0.0, 0.0],
-        float(rates[0]), float(rates[1]), float(rates[2]), thrust)
+    return attitude_target(RATES_THRUST_MASK, (1.0, 0.0, 0.0, 0.0), np.asarray(rates_frd_rad_s, dtype=float),
+                           collective_n, max_collective_thrust_n, time_boot_ms, target_system, target_component)
 
 
 @dataclass(frozen=True)
