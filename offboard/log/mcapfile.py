@@ -67,7 +67,7 @@ class ChunkWriter:
         self._sink = sink
         self._chunk = bytearray()
         self._index: dict[int, list[tuple[int, int]]] = {}   # channel -> (log time, offset in the chunk)
-        self._compressor = zstandard.ZstdCompressor()
+        self._compressor = zstandard.ZstdCompressor(level=1)  # on JSON chunks: faster than 3 and as small
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk_indexes = bytearray()                     # serialised ChunkIndex records, for the summary

@@ -1,93 +1,24 @@
-"""The JSON text of the flight log's messages, fast: each message's shape is a plain dict builder (the
-definition), compiled once into a ``str.format`` template whose slots take the JSON text of the values.
+"""The flight log's messages: each message a plain dict (its builder below names its fields once), written as
+JSON by orjson.
 
-A record of a control period has ~80 numbers; what it costs is turning them into text. Each number is turned
-once (``repr``: the shortest text that reads back as the same float, which is what ``json.dumps`` writes) and
-reused where the log repeats it (t on every topic, p_* in /desired twice, z and p_* again on /tf and /scene).
-The text is byte for byte what ``json.dumps(builder(...), separators=(",", ":"))`` gives, NaN and infinities
-written as null (JSON has neither), as :func:`encode` does for any message.
+A record of a control period holds ~80 numbers, and what the record costs is turning them into text: orjson
+writes each float as its shortest text that reads back as the same float (what ``json.dumps`` writes, in the
+same few microseconds that the standard library spends on three numbers), and NaN and infinities as null (JSON has
+neither). numpy arrays and scalars are taken as they are.
 """
 
 from __future__ import annotations
 
-import json
-import math
-from typing import Any, Callable, Iterable
+from typing import Any
 
-import numpy as np
-from numpy.typing import ArrayLike
+import orjson
 
-from offboard.log import scene
-
-_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
-Slot = int | tuple[str, ...] | None   # one value; a list of n values; a dict of these keys
+_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 
 
-def _finite(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, list):
-        return [_finite(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    return value
-
-
-def encode(message: dict[str, Any]) -> bytes:
+def encode(message: Any) -> bytes:
     """JSON bytes of a message; NaN and infinities (not JSON) become null."""
-    try:
-        text = _ENCODER.encode(message)
-    except ValueError:
-        text = _ENCODER.encode(_finite(message))
-    return text.encode("utf-8")
-
-
-def template(build: Callable[..., Any], *shape: Slot) -> Callable[..., str]:
-    """``build``'s JSON as a format function of the JSON texts of its arguments' values, in order.
-
-    Each ``shape`` item says what ``build`` gets in that place: None one value, n a list of n values, a tuple of
-    names a dict of one value each; the returned function takes one text per value, flattened in that order."""
-    count = 0
-
-    def marker() -> str:
-        nonlocal count
-        count += 1
-        return f"@{count - 1}@"
-
-    args = [marker() if s is None else [marker() for _ in range(s)] if isinstance(s, int)
-            else {k: marker() for k in s} for s in shape]
-    text = _ENCODER.encode(build(*args)).replace("{", "{{").replace("}", "}}")
-    for k in range(count):  # a value build does not use (z's velocities on /tf) is no slot: format skips it
-        text = text.replace(f'"@{k}@"', f"{{{k}}}")
-    return text.format
-
-
-def numbers(values: Iterable[float]) -> list[str]:
-    """The JSON texts of floats (null for NaN and infinities: a finite repr never holds an 'n')."""
-    texts = list(map(repr, values))
-    if "n" in "".join(texts):
-        texts = [text if "n" not in text else "null" for text in texts]
-    return texts
-
-
-def number(value: float | None) -> str:
-    """The JSON text of an optional float."""
-    return "null" if value is None or not math.isfinite(value) else repr(float(value))
-
-
-def vector(texts: list[str]) -> str:
-    """A JSON array of number texts."""
-    return "[" + ",".join(texts) + "]"
-
-
-def optional_vector(values: list[float] | None) -> str:
-    """A JSON array of floats, or null."""
-    return "null" if values is None else vector(numbers(values))
-
-
-def text(value: str | None) -> str:
-    """A JSON string, or null."""
-    return "null" if value is None else _ENCODER.encode(value)
+    return orjson.dumps(message, option=_OPTIONS)
 
 
 # --------------------------------------------------------------------------------------------- the messages
@@ -128,22 +59,3 @@ def link(t: Any, rx: Any, tx: Any, sent: Any, age: Any, drops: Any, gaps: Any, p
     """/link: the link counters and health."""
     return {"t": t, "rx": rx, "tx": tx, "setpoints_sent": sent, "telemetry_age_s": age, "drops": drops,
             "telemetry_gaps": gaps, "loop_period_s": period, "failsafe": failsafe}
-
-
-STAMP = ("sec", "nsec")
-STATE = template(state, None, None, 12)
-DESIRED = template(desired, None, None, None, None, None)
-CONTROL = template(control, None, None, None, None, None)
-ESTIMATES = template(estimates, None, 12, None, None)
-TENSION = template(tension, None, None, None, None)
-LYAPUNOV = template(lyapunov, None, None)
-LINK = template(link, *[None] * 9)
-FRAME_TRANSFORMS = template(scene.frame_transforms, STAMP, 12, 3)
-BODIES = template(scene.bodies, STAMP, 12, 3)
-
-
-def desired_path(points_m: ArrayLike) -> Callable[[str, str], str]:
-    """/scene's desired path through these (K, 3) points, as a format function of the stamp's sec and nsec texts
-    (the points' text is made once: the path is written again every second)."""
-    points = _finite(np.asarray(points_m, dtype=float).tolist())
-    return template(lambda stamp: scene.desired_path(stamp, points), STAMP)

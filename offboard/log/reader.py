@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import orjson
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -186,7 +187,7 @@ def iter_topic(messages: list[Message], channels: dict[int, Channel], topic: str
     ids = {cid for cid, c in channels.items() if c.topic == topic}
     for m in messages:
         if m.channel_id in ids:
-            yield json.loads(m.data)
+            yield orjson.loads(m.data)
 
 
 @dataclass(frozen=True)
@@ -264,7 +265,7 @@ def _read(path: Path, points: int | None) -> _Read:
                     if keep:
                         next_ns = record_ns + step_ns
                 if keep or name == "/log":
-                    topic[name].append(json.loads(record[4]))
+                    topic[name].append(orjson.loads(record[4]))
             elif opcode == Opcode.CHANNEL:
                 if record.topic in topic:
                     channels[record.id] = record.topic

@@ -1,11 +1,9 @@
 """The flight log: an MCAP file that Foxglove and every MCAP reader opens, written once per control period.
 
 Writer: :class:`offboard.log.mcapfile.ChunkWriter` (the ``mcap`` package's records; one ``struct`` call per message;
-chunks finished on demand, which is what bounds the loss on a crash), and each message's JSON from a template
-compiled from its dict builder (:mod:`offboard.log.messages`: each number turned into text once per record). The
-live view
-(:mod:`offboard.log.live`, foxglove-sdk's WebSocket server) is a second sink: ``FlightLog.live`` is handed
-every message as written, the same topic, time and JSON bytes.
+chunks finished on demand, which is what bounds the loss on a crash), and each message a dict written as JSON by
+orjson (:mod:`offboard.log.messages`). The live view (:mod:`offboard.log.live`, foxglove-sdk's WebSocket server)
+is a second sink: ``FlightLog.live`` is handed every message as written, the same topic, time and JSON bytes.
 
 Encoding: JSON messages, each channel with a JSON schema. Foxglove's well-known schemas (in their JSON
 form) where one fits, so the 3-D panel shows the bodies without plugins:
@@ -198,8 +196,7 @@ class FlightLog:
         self._channels = {topic: self._register(topic, schema) for topic, schema in CHANNELS.items()}
         self._sequence = dict.fromkeys(CHANNELS, 0)
         self._output = output
-        self._output_text = messages.text(output)
-        self._path = None if desired_path_m is None else messages.desired_path(desired_path_m)
+        self._path = None if desired_path_m is None else np.asarray(desired_path_m, dtype=float).tolist()
         self._chunk_period_s = chunk_period_s
         self._viz_period_s = 0.0 if not viz_rate_hz else 1.0 / viz_rate_hz
         self._wall0 = time.perf_counter()
@@ -293,8 +290,8 @@ class FlightLog:
             self._base_ns = time.time_ns() - round(t * 1e9)
         return max(0, self._base_ns + round(t * 1e9))
 
-    def _put(self, topic: str, log_ns: int, text: str) -> None:
-        data = text.encode()
+    def _put(self, topic: str, log_ns: int, message: dict[str, Any]) -> None:
+        data = encode(message)
         sequence = self._sequence[topic] = self._sequence[topic] + 1
         self._writer.add_message(self._channels[topic], log_ns, data, sequence)
         if self.live is not None:
@@ -311,67 +308,50 @@ class FlightLog:
         ns = self._ns(t)
         wall = time.perf_counter() - self._wall0 if sample.wall_s is None else float(sample.wall_s)
         z = np.asarray(sample.z, dtype=float).tolist()
-        jet = np.asarray(sample.p_star, dtype=float).ravel().tolist()
+        jet = np.asarray(sample.p_star, dtype=float).reshape(-1, 3).tolist()
         xi = np.asarray(sample.xi, dtype=float).tolist()
-        p_star = jet[0:3]
+        p_star = jet[0]
         error = [a - b for a, b in zip(z[0:3], p_star)]
-        vectors = [_floats(v) for v in (sample.u_enu, sample.setpoint_ned, sample.thrust_body_frd, sample.d_true,
-                                        sample.D_true)]
+        d_true, D_true = _floats(sample.d_true), _floats(sample.D_true)  # noqa: N806 - the paper's D
         tension = None if sample.tension_true is None else float(sample.tension_true)
         predicted = None if sample.tension_predicted is None else float(sample.tension_predicted)
-        h = sample.link
-        period = None if h is None or h.loop_period_s is None else float(h.loop_period_s)
-        age = None if h is None or h.telemetry_age_s is None else float(h.telemetry_age_s)
-        # Every number of the record turned into text in one go: t 0, wall 1, z 2:14, error 14:17, its norm 17,
-        # xi 18:30, tension, predicted, V6, age, period 30:35, the jet 35:35+J, then the vectors present.
-        v6 = sample.v6
-        values = [t, wall, *z, *error, math.hypot(*error), *xi, math.nan if tension is None else tension,
-                  math.nan if predicted is None else predicted, math.nan if v6 is None else float(v6),
-                  math.nan if age is None else age, math.nan if period is None else period, *jet]
-        for v in vectors:
-            values += v or ()
-        nums = messages.numbers(values)
-        texts, at = [], 35 + len(jet)
-        for v in vectors:
-            texts.append("null" if v is None else messages.vector(nums[at:at + len(v)]))
-            at += 0 if v is None else len(v)
-        rows = [",".join(nums[i:i + 3]) for i in range(35, 35 + len(jet), 3)]
-        tt, zt = nums[0], nums[2:14]
-        self._put("/state", ns, messages.STATE(tt, nums[1], *zt))
-        self._put("/desired", ns, messages.DESIRED(tt, f"[{rows[0]}]", "[[" + "],[".join(rows) + "]]",
-                                                   messages.vector(nums[14:17]), nums[17]))
-        self._put("/control", ns, messages.CONTROL(tt, texts[0], self._output_text, texts[1], texts[2]))
-        self._put("/estimates", ns, messages.ESTIMATES(tt, *nums[18:30], texts[3], texts[4]))
         slack = None if sample.slack_true is None else bool(sample.slack_true)
+        put = self._put
+        put("/state", ns, messages.state(t, wall, z))
+        put("/desired", ns, messages.desired(t, p_star, jet, error, math.hypot(*error)))
+        put("/control", ns, messages.control(t, _floats(sample.u_enu), self._output, _floats(sample.setpoint_ned),
+                                             _floats(sample.thrust_body_frd)))
+        put("/estimates", ns, messages.estimates(t, xi, d_true, D_true))
         if tension is not None or slack is not None or predicted is not None:
-            self._put("/tension", ns, messages.TENSION(tt, nums[30], "null" if slack is None else
-                                                       "true" if slack else "false", nums[31]))
-        if v6 is not None:
-            self._put("/lyapunov", ns, messages.LYAPUNOV(tt, nums[32]))
+            put("/tension", ns, messages.tension(t, tension, slack, predicted))
+        if sample.v6 is not None:
+            put("/lyapunov", ns, messages.lyapunov(t, float(sample.v6)))
         link = None
+        h = sample.link
         if h is not None:
-            self._put("/link", ns, messages.LINK(tt, str(int(h.rx)), str(int(h.tx)), str(int(h.setpoints_sent)),
-                                                 nums[33], str(int(h.drops)), str(int(h.telemetry_gaps)), nums[34],
-                                                 messages.text(h.failsafe)))
+            period = None if h.loop_period_s is None else float(h.loop_period_s)
+            age = None if h.telemetry_age_s is None else float(h.telemetry_age_s)
+            put("/link", ns, messages.link(t, int(h.rx), int(h.tx), int(h.setpoints_sent), age, int(h.drops),
+                                           int(h.telemetry_gaps), period, h.failsafe))
             link = {"setpoints_sent": int(h.setpoints_sent), "telemetry_gaps": int(h.telemetry_gaps),
                     "loop_period_s": period, "failsafe": h.failsafe}
         self._metrics.add(t, z[0:3], p_star, tension_n=tension, slack=slack, link=link)
         self._records += 1
-        self._last_wall, self._final = wall, (xi, vectors[3], vectors[4])
+        self._last_wall, self._final = wall, (xi, d_true, D_true)
         if t >= self._next_viz - 1e-9:  # a grid of flight time (rounding would otherwise skip records)
             self._next_viz = max(self._next_viz, t) + self._viz_period_s
-            self._record_scene(t, ns, zt, nums[35:38])
+            self._record_scene(t, ns, z, p_star)
         self._last_t = t
         self._maybe_finish_chunk(t)
 
-    def _record_scene(self, t: float, ns: int, z: list[str], p_star: list[str]) -> None:
-        """/tf and /scene from the number texts of z and p_*."""
-        sec, nsec = (str(v) for v in divmod(ns, 1_000_000_000))
-        self._put("/tf", ns, messages.FRAME_TRANSFORMS(sec, nsec, *z, *p_star))
-        self._put("/scene", ns, messages.BODIES(sec, nsec, *z, *p_star))
+    def _record_scene(self, t: float, ns: int, z: list[float], p_star: list[float]) -> None:
+        """/tf and /scene of the bodies and the desired point; the desired path once per PATH_PERIOD_S."""
+        stamp = scene.stamp(ns)
+        self._put("/tf", ns, scene.frame_transforms(stamp, z, p_star))
+        self._put("/scene", ns, scene.bodies(stamp, z, p_star))
         if self._path is not None and t >= self._next_path - 1e-9:
             self._next_path = max(self._next_path, t) + PATH_PERIOD_S
-            self._put("/scene", ns, self._path(sec, nsec))
+            self._put("/scene", ns, scene.desired_path(stamp, self._path))
 
     def _maybe_finish_chunk(self, t: float) -> None:
         if self._chunk_t0 is None:
@@ -392,8 +372,8 @@ class FlightLog:
         if number is None or not 0 <= number <= 5:
             raise LogError(f"unknown log level {level!r}; use one of {', '.join(LEVELS)}")
         ns = self._ns(self._last_t if t is None else float(t))
-        self._put("/log", ns, encode({"timestamp": scene.stamp(ns), "level": number, "message": str(text),
-                                      "name": "slungload", "file": "", "line": 0}).decode())
+        self._put("/log", ns, {"timestamp": scene.stamp(ns), "level": number, "message": str(text),
+                               "name": "slungload", "file": "", "line": 0})
 
     def write_metrics(self, metrics: dict[str, Any]) -> None:
         """Store the flight's metrics as a metadata record named "metrics" (review recomputes, never reads it)."""
