@@ -140,6 +140,8 @@ ZERO_OFFSET_Q = (0.0, 0.0, 0.0, 0.0)   # ATTITUDE_QUATERNION's repr_offset_q
 RATE_IGNORE_BITS = (MAV.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,  # body roll, pitch, yaw rates ignored
                     MAV.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
                     MAV.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+ALL_RATES_IGNORED = sum(RATE_IGNORE_BITS)
+ATTITUDE_IGNORE = MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 
 
 def _clipped(x: float, y: float, z: float) -> tuple[float, float, float]:
@@ -148,9 +150,10 @@ def _clipped(x: float, y: float, z: float) -> tuple[float, float, float]:
             -1.0 if z < -1.0 else 1.0 if z > 1.0 else z)
 
 
-@dataclass
+@dataclass(slots=True)
 class Command:
-    """The vehicle's current setpoint: a body thrust at an attitude (thrust_body) or a world force."""
+    """The vehicle's current setpoint: a body thrust at an attitude (thrust_body) or a world force (one per setpoint
+    taken: a record to treat as read-only)."""
 
     q_wxyz: tuple[float, float, float, float] | None = None   # attitude setpoint, FRD -> NED
     thrust_body: tuple[float, float, float] | None = None     # normalised, FRD
@@ -159,6 +162,7 @@ class Command:
     velocity_ned_m_s: np.ndarray | None = None
     rates_frd_rad_s: tuple[float, float, float] | None = None  # rates-only attitude setpoint (a quadrotor's rate loop)
     yaw_rate_rad_s: float = 0.0                # beside an attitude: PX4's yaw_sp_move_rate (a quadrotor)
+    demand: AttitudeDemand | RatesDemand | None = None  # what the vehicle flies in OFFBOARD, for those two kinds
 
 
 class Autopilot:
@@ -195,7 +199,6 @@ class Autopilot:
         self.t0_k: int | None = None            # step of t = 0 (the first armed OFFBOARD)
         self.frozen = False                      # disarmed in flight
         self.command = Command()
-        self._flown: tuple[Command, Demand] | None = None   # the setpoint's demand, and the command it is of
         self.hold_ned: np.ndarray | None = None  # hold/land reference position
         self.setpoint_times_us: deque[int] = deque(maxlen=2)
         self.setpoint_stamp_ms = -1              # time_boot_ms of the latest valid setpoint
@@ -489,7 +492,8 @@ class Autopilot:
         self.command = command
         self.accepted_setpoints += 1
         self.setpoint_times_us.append(self.boot_us)
-        self.setpoint_stamp_ms = max(self.setpoint_stamp_ms, time_boot_ms)
+        if time_boot_ms > self.setpoint_stamp_ms:
+            self.setpoint_stamp_ms = time_boot_ms
 
     def _on_attitude_target(self, msg: MAV.MAVLink_message) -> None:
         """A SET_ATTITUDE_TARGET message object: its fields as floats, in wire order (thrust_body zero if the
@@ -507,7 +511,7 @@ class Autopilot:
          tx, ty, tz) = values
         if target_system not in self._vehicle_systems or target_component not in self._vehicle_components:
             return
-        rates_only = mask & MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE != 0
+        rates_only = mask & ATTITUDE_IGNORE != 0
         if rates_only and not self.vehicle.takes_rates:
             self._refuse("rates", "attitude setpoint refused: attitude ignored")
             return
@@ -520,26 +524,34 @@ class Autopilot:
         if not (isfinite(x) and isfinite(y) and isfinite(z)):
             self._refuse("thrust", "attitude setpoint refused: thrust not finite")
             return
-        if max(abs(x), abs(y), abs(z)) > 1.0 + THRUST_SLACK:
+        largest = 1.0 + THRUST_SLACK
+        if abs(x) > largest or abs(y) > largest or abs(z) > largest:
             self._refuse("thrust_range", "attitude setpoint refused: thrust beyond -1..1")
             return
-        roll_ignored, pitch_ignored, yaw_ignored = RATE_IGNORE_BITS  # the ignored axes' rates are zero
-        roll, pitch, yaw = (0.0 if mask & roll_ignored else roll, 0.0 if mask & pitch_ignored else pitch,
-                            0.0 if mask & yaw_ignored else yaw)
-        limit = MAX_BODY_RATE_RAD_S   # a finite rate beyond it (a non-finite one is refused, or ignored, below)
-        if (abs(roll) > limit and isfinite(roll)) or (abs(pitch) > limit and isfinite(pitch)) \
-                or (abs(yaw) > limit and isfinite(yaw)):
-            self._refuse("rates_range", f"setpoint refused: body rate above {MAX_BODY_RATE_RAD_S:g} rad/s")
-            return
+        if mask & ALL_RATES_IGNORED == ALL_RATES_IGNORED:  # no body rate used (thrust_body's setpoint)
+            roll = pitch = yaw = 0.0
+        else:
+            roll_ignored, pitch_ignored, yaw_ignored = RATE_IGNORE_BITS  # the ignored axes' rates are zero
+            roll, pitch, yaw = (0.0 if mask & roll_ignored else roll, 0.0 if mask & pitch_ignored else pitch,
+                                0.0 if mask & yaw_ignored else yaw)
+            limit = MAX_BODY_RATE_RAD_S   # a finite rate beyond it (a non-finite one is refused, or ignored, below)
+            if (abs(roll) > limit and isfinite(roll)) or (abs(pitch) > limit and isfinite(pitch)) \
+                    or (abs(yaw) > limit and isfinite(yaw)):
+                self._refuse("rates_range", f"setpoint refused: body rate above {MAX_BODY_RATE_RAD_S:g} rad/s")
+                return
         thrust_body = _clipped(x, y, z)
         if rates_only:  # a quadrotor's rate loop: the body rates and the thrust
             if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw)):
                 self._refuse("rates_finite", "rates setpoint refused: rates not finite")
                 return
-            self._accept(Command(rates_frd_rad_s=(roll, pitch, yaw), thrust_body=thrust_body), time_boot_ms)
+            rates = (roll, pitch, yaw)
+            self._accept(Command(rates_frd_rad_s=rates, thrust_body=thrust_body,
+                                 demand=RatesDemand(rates, thrust_body)), time_boot_ms)
             return
-        self._accept(Command(q_wxyz=(qw / norm, qx / norm, qy / norm, qz / norm), thrust_body=thrust_body,
-                             yaw_rate_rad_s=yaw if isfinite(yaw) else 0.0), time_boot_ms)
+        q = (qw / norm, qx / norm, qy / norm, qz / norm)
+        yaw_rate = yaw if isfinite(yaw) else 0.0
+        self._accept(Command(q_wxyz=q, thrust_body=thrust_body, yaw_rate_rad_s=yaw_rate,
+                             demand=AttitudeDemand(q, thrust_body, yaw_rate)), time_boot_ms)
 
     def _on_position_target(self, msg: MAV.MAVLink_message) -> None:
         if not self._for_vehicle(msg.target_system, msg.target_component):
@@ -615,19 +627,11 @@ class Autopilot:
             self.statustext(f"failsafe: setpoints lost, {action}", MAV.MAV_SEVERITY_CRITICAL)
 
     def _demand(self) -> Demand:
-        """What the current mode and setpoint ask of the vehicle (the hold controller reads the state now); an
-        attitude or rates setpoint's demand is made once per setpoint."""
-        cmd = self.command
-        if self.mode == MODE_OFFBOARD and cmd.thrust_body is not None:
-            flown = self._flown
-            if flown is not None and flown[0] is cmd:
-                return flown[1]
-            if cmd.q_wxyz is not None:
-                self._flown = cmd, AttitudeDemand(cmd.q_wxyz, cmd.thrust_body, cmd.yaw_rate_rad_s)
-                return self._flown[1]
-            if cmd.rates_frd_rad_s is not None:
-                self._flown = cmd, RatesDemand(cmd.rates_frd_rad_s, cmd.thrust_body)
-                return self._flown[1]
+        """What the current mode and setpoint ask of the vehicle: in OFFBOARD an attitude or rates setpoint's demand
+        (made with the setpoint), else the force of the mode (the hold controller reads the state now)."""
+        demand = self.command.demand
+        if demand is not None and self.mode == MODE_OFFBOARD:
+            return demand
         return ForceDemand(self._world_force_ned())
 
     def _world_force_ned(self) -> np.ndarray:
@@ -656,12 +660,14 @@ class Autopilot:
     # ---- telemetry -------------------------------------------------------------------------------------------
     def _telemetry(self) -> None:
         self._noisy = None  # a new state: the sample a request between the steps drew is the previous one's
-        self._stamp()
         if self.k % self._steps_per_s == 1 % self._steps_per_s:
             # The load's first: a ground station that keeps "the latest HEARTBEAT" (pymavlink's mavutil, so
             # MAVProxy) then reads the autopilot's, and its PX4 mode names keep working.
             self._send(self._load_heartbeat(), load=True)
             self._send(self._heartbeat())
+        if not self._schedule:  # every stream switched off (the offline loop reads the plant instead)
+            return
+        self._stamp()
         vehicle_sent = load_sent = False
         k, out = self.k, self._out
         for load, period, build, state in self._schedule:
@@ -688,8 +694,8 @@ class Autopilot:
         switched off altogether, the other's alone makes the sample.
         """
         streams = self._state_streams
-        return (vehicle_sent or not streams["vehicle"]) and (load_sent or not streams["load"]) \
-            and (vehicle_sent or load_sent)
+        return (vehicle_sent or load_sent) and (vehicle_sent or not streams["vehicle"]) \
+            and (load_sent or not streams["load"])
 
     def _update_schedule(self) -> None:
         """The streamed messages in sending order (vehicle first): (is the load's, period, builder, carries the

@@ -176,11 +176,14 @@ def _project(y: Sequence[float], M: float, m: float, l: float) -> tuple[list[flo
 
 
 def _vec3(value: ArrayLike, name: str) -> list[float]:
-    # Anything but an array is taken as a sequence of numbers (a scalar fails to iterate, as before).
-    out = value.tolist() if isinstance(value, np.ndarray) else [float(x) for x in cast(Iterable[SupportsFloat], value)]
-    if len(out) != 3 or not (math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])):
-        raise PlantError(f"{name} must be 3 finite numbers, got {value!r}")
-    return out
+    # Anything but an array is taken as a sequence of numbers (a scalar fails to iterate, as before). The cast names
+    # its type as a string: a subscripted type would be built anew at every call (three per step).
+    out = value.tolist() if isinstance(value, np.ndarray) else list(map(float, cast("Iterable[SupportsFloat]", value)))
+    if len(out) == 3:
+        x, y, z = out
+        if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+            return out
+    raise PlantError(f"{name} must be 3 finite numbers, got {value!r}")
 
 
 def _limited(force: list[float], limit: float) -> list[float]:
@@ -477,13 +480,20 @@ class Plant:
     def step(self, dt: float, force_enu_n: ArrayLike, wind_load_n: ArrayLike, wind_vehicle_n: ArrayLike) -> None:
         """Advance dt seconds holding the commanded force (ENU, N) and the winds on the load and the vehicle.
 
-        Raises PlantError, the state left as it was, when the step needs more than MAX_EVALUATIONS_PER_STEP
-        evaluations of the dynamics (a diverging state)."""
+        Raises PlantError for a dt or an input that is not finite, and, the state left as it was, when the step needs
+        more than MAX_EVALUATIONS_PER_STEP evaluations of the dynamics (a diverging state)."""
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
             raise PlantError(f"dt must be a positive finite number, got {dt!r}")
-        command = _vec3(force_enu_n, "force_enu_n")
-        self._u_cmd = command if self._unlimited else _limited(command, self.params.max_force_n)
-        self._w, self._W = _vec3(wind_load_n, "wind_load_n"), _vec3(wind_vehicle_n, "wind_vehicle_n")
+        self.advance(dt, _vec3(force_enu_n, "force_enu_n"), _vec3(wind_load_n, "wind_load_n"),
+                     _vec3(wind_vehicle_n, "wind_vehicle_n"))
+
+    def advance(self, dt: float, force_enu_n: list[float], wind_load_n: list[float],
+                wind_vehicle_n: list[float]) -> None:
+        """:meth:`step` on inputs known to be good, not checked again: dt > 0 and each vector a new list of 3 finite
+        floats, kept as it is (the emulated vehicle's step, whose force comes from a checked setpoint and whose
+        winds are the bridge's own)."""
+        self._u_cmd = force_enu_n if self._unlimited else _limited(force_enu_n, self.params.max_force_n)
+        self._w, self._W = wind_load_n, wind_vehicle_n
         self._u0 = self._u_applied
         self._t0 = self._time
         t1 = self._time + dt

@@ -309,13 +309,13 @@ class FullyActuated:
         if q != previous:  # a held attitude (the thrust_body output's level one) keeps its rotation
             self._rows = _rotation_rows(q)  # also rotates the odometry's velocity
             self._rotation = None
-        r = self._rows
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = self._rows
         # setpoints.thrust_body_to_force_ned, then NED -> ENU, on plain floats
         tx, ty, tz = thrust_body.tolist() if isinstance(thrust_body, np.ndarray) else thrust_body
         lx, ly, lz = self._max_thrust
         x, y, z = tx * lx, ty * ly, tz * lz
-        north, east = r[0] * x + r[1] * y + r[2] * z, r[3] * x + r[4] * y + r[5] * z
-        plant.step(dt, [east, north, -(r[6] * x + r[7] * y + r[8] * z)], wind_load_n, wind_vehicle_n)
+        plant.advance(dt, [r3 * x + r4 * y + r5 * z, r0 * x + r1 * y + r2 * z, -(r6 * x + r7 * y + r8 * z)],
+                      wind_load_n.tolist(), wind_vehicle_n.tolist())
 
 
 # ---- the quadrotor ----------------------------------------------------------------------------------------

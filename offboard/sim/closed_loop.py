@@ -50,7 +50,7 @@ from offboard.control.period import BALL_TOLERANCE, ControlPeriod, OutOfDomain, 
 from offboard.control.sample import Schedule, evaluate_many
 from offboard.kernel import mission as mission_mod
 from offboard.kernel import trajectory
-from offboard.kernel.mavlink.codec import Codec, Fields, parse_datagram
+from offboard.kernel.mavlink.codec import Codec, Fields, parse_datagram, scan_fast
 from offboard.kernel.mavlink.setpoints import Demand, ThrustBodyOutput, output_mode
 from offboard.kernel.model import disturbances, tension
 from sim_bridge import scenario
@@ -409,11 +409,12 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, progress: Prog
     n = int(math.floor(duration * rate_hz + 1e-9)) + 1
     t = np.arange(n, dtype=np.float64) * period
     zs, xis, us, desired = np.zeros((n, 12)), np.zeros((n, 12)), np.zeros((n, 3)), np.zeros((n, 3))
-    z = plant.plant.z
+    zs[0] = plant.plant.z  # then each period's state is written here by the plant, and the period reads it there
     control = ControlPeriod(run.ctrl, run.traj, run.xi0,
                             inner_loop=inner_loop(run.mission, run.ctrl.gains, run.ctrl.compiled))
     next_report = progress_every_s
     max_slack_s = run.mission.sim.max_slack_s
+    bridge_plant = plant.plant
 
     def so_far(count: int) -> ClosedLoopResult:
         return plant.truth(_finish(run, t[:count], np.hstack([zs[:count], xis[:count]]), start, count,
@@ -422,22 +423,23 @@ def _simulate_sampled(run: _Run, duration: float, rate_hz: float, progress: Prog
     times = t.tolist()
     measured = control.inner_loop is not None  # only an inner loop reads the vehicle's attitude and rates
     for k, tk in enumerate(times):
+        z = zs[k]
         try:
             step = control(tk, z, period, attitude=plant.attitude, rates=plant.rates) if measured \
                 else control(tk, z, period)
         except OutOfDomain as exc:
             raise ControllerDomainError(exc.reason, exc.t, so_far(k)) from None
-        zs[k], xis[k], us[k], desired[k] = z, step.xi, step.u, step.jet[0]
+        xis[k], us[k], desired[k] = step.xi, step.u, step.jet[0]
         if k + 1 < n:
             try:
-                z = plant(tk, step.demand)
+                zs[k + 1] = plant(tk, step.demand)
             except PlantError as exc:
                 raise ControllerDomainError(f"the state diverged: {exc}", times[k + 1], so_far(k + 1)) from None
-            if plant.plant.slack_time_s > max_slack_s:
-                raise CableSlackError(f"the cable was slack for {plant.plant.slack_time_s:.3f} s in all, beyond "
+            if bridge_plant.slack_time_s > max_slack_s:
+                raise CableSlackError(f"the cable was slack for {bridge_plant.slack_time_s:.3f} s in all, beyond "
                                       f"sim.max_slack_s = {max_slack_s:g} s", times[k + 1], so_far(k + 1))
         if progress is not None and tk >= next_report - 1e-9:
-            progress(tk, float(np.linalg.norm(zs[k, 0:3] - step.jet[0])))
+            progress(tk, float(np.linalg.norm(z[0:3] - step.jet[0])))
             next_report += progress_every_s
     return so_far(n)
 
@@ -448,10 +450,10 @@ class _EmulatedAutopilot:
     The autopilot's step is the period (``autopilot.telemetry_hz`` set to the rate; the bridge rounds it to a
     whole microsecond). The flight starts as the app starts it: a setpoint stream, arm, OFFBOARD, then the step of
     t = 0, which has no physics. Each call then sends the force held over the next period in the mission's
-    output mode (packed by a codec with the app's ids and parsed as the bridge parses a datagram) and takes one
-    step; the true state is read back from the autopilot's plant (its telemetry streams are switched off with
-    SET_MESSAGE_INTERVAL: they would only be dropped). It keeps the
-    true tension and slack state of every sample (the first: taut at the initial state).
+    output mode (packed by a codec with the app's ids and taken from those bytes as the bridge takes a datagram)
+    and takes one step; the true state is read back from the autopilot's plant (its telemetry streams are switched
+    off with SET_MESSAGE_INTERVAL: they would only be dropped). It keeps the slack state of every sample (the
+    first: taut at the initial state).
     """
 
     def __init__(self, run: _Run, rate_hz: float) -> None:
@@ -462,7 +464,6 @@ class _EmulatedAutopilot:
         self.target = (m.autopilot.system_id, m.autopilot.component_id)
         self.codec, self.parser = Codec(m.link.system_id, m.link.component_id), Codec(255, 0)
         self.slack: list[bool] = [False]
-        self.tension_n: list[float] = [math.nan]
         self._start()
 
     @property
@@ -484,14 +485,22 @@ class _EmulatedAutopilot:
         return self.autopilot.dt
 
     def _send(self, msg: mavlink.MAVLink_message | Fields) -> None:
-        for parsed in parse_datagram(self.parser, self.codec.frame(msg)).messages:
+        """Pack msg as the app does and hand the bytes to the autopilot as the bridge does: a fast frame straight
+        (:meth:`sim_bridge.autopilot.Autopilot.handle_frame`), anything else parsed."""
+        data = self.codec.frame(msg)
+        scanned, start = scan_fast(self.parser, data)
+        if scanned and start == len(data):
+            for fast, begin, end, mlen, incompat in scanned:
+                self.autopilot.handle_frame(fast, data, begin, end, mlen, incompat, False)
+            return
+        for parsed in parse_datagram(self.parser, data).messages:
             self.autopilot.handle(parsed)
 
     def _setpoint(self, u: Array | Demand) -> mavlink.MAVLink_message | Fields:
         """The output mode's setpoint of u, as the app builds it (thrust_body: the payload's values, the same
         bytes as the message)."""
         if isinstance(self.output, ThrustBodyOutput):
-            return self.output.fields(u, self.autopilot.boot_ms, self.target)[0]
+            return self.output.payload(u, self.autopilot.boot_ms, self.target)
         return self.output.setpoint(u, self.autopilot.boot_ms, self.target)[0]
 
     def _start(self) -> None:
@@ -515,13 +524,14 @@ class _EmulatedAutopilot:
                                f"armed {ap.armed})")
         ap.drain()
 
-    def __call__(self, t: float, u: Array | Demand) -> Array:
+    def __call__(self, t: float, u: Array | Demand) -> list[float]:
+        """Send u's setpoint and take one step; the state then (p, P, v, V), ENU, as floats."""
         ap = self.autopilot
         self._send(self._setpoint(u))
         ap.tick()
-        self.slack.append(bool(ap.plant.slack))
-        self.tension_n.append(float(ap.plant.tension_n))
-        return ap.plant.z
+        plant = ap.plant
+        self.slack.append(plant.slack)
+        return plant.state
 
     def truth(self, result: ClosedLoopResult) -> ClosedLoopResult:
         """The result with the plant's slack flags, and zero tension where the cable was slack (elsewhere (5)

@@ -48,37 +48,56 @@ from offboard.kernel.mission import Mission
 from offboard.kernel.model import GRAVITY_M_S2
 
 GRAVITY_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
+Vector3 = tuple[float, float, float]
 
 
 @functools.lru_cache(maxsize=16)
-def _level(yaw_deg: float) -> tuple[Array, Array]:
-    """The level attitude of ENU heading yaw_deg and its rotation matrix (body FRD -> NED), read-only: a mission
-    holds one heading, so each setpoint reuses them (the same values frames would compute each time)."""
+def _level(yaw_deg: float) -> Array:
+    """The level attitude of ENU heading yaw_deg (body FRD -> NED quaternion), read-only: a mission holds one
+    heading, so each setpoint reuses it."""
     q = frames.quaternion_from_yaw_ned(frames.yaw_enu_to_ned(math.radians(yaw_deg)))
-    rotation = frames.quaternion_to_matrix(q)
     q.setflags(write=False)
-    rotation.setflags(write=False)
-    return q, rotation
+    return q
 
 
 def level_attitude(yaw_deg: float) -> Array:
     """The level attitude (body FRD -> NED quaternion w, x, y, z) of ENU heading yaw_deg."""
-    return _level(float(yaw_deg))[0].copy()
+    return _level(float(yaw_deg)).copy()
+
+
+@dataclass(frozen=True)
+class LevelFrame:
+    """The level attitude of a heading and a vehicle's per-axis thrust limits as floats: what the thrust_body
+    output rotates and divides every force by, made once per mission (:func:`level_frame`)."""
+
+    q_wxyz: tuple[float, float, float, float]
+    ned_to_frd: tuple[float, ...]  # the attitude's rotation transposed, row by row (9 floats)
+    max_thrust_n: Vector3
+
+    def normalised(self, force_enu_n: Array) -> tuple[Vector3, Vector3]:
+        """(the force in NED, the force in body FRD divided per axis by max_thrust_n) of a force (ENU, N), as floats.
+
+        For a finite force, the bits of ``frames.enu_to_ned(f)`` and of ``frames.ned_to_frd(., q) / max_thrust_n``:
+        numpy's product of these small matrices adds the terms to 0.0 in order without fused multiply-adds, as each
+        line here does (a sum started at 0.0 turns -0.0 into 0.0, hence the 0.0 of the NED swap). A force that is
+        not finite gives a thrust_body that is not finite either, though not always on the same axes."""
+        x, y, z = force_enu_n.tolist()
+        north, east, down = y + 0.0, x + 0.0, 0.0 - z
+        r = self.ned_to_frd
+        lx, ly, lz = self.max_thrust_n
+        return (north, east, down), ((0.0 + r[0] * north + r[1] * east + r[2] * down) / lx,
+                                     (0.0 + r[3] * north + r[4] * east + r[5] * down) / ly,
+                                     (0.0 + r[6] * north + r[7] * east + r[8] * down) / lz)
 
 
 @functools.lru_cache(maxsize=16)
-def _per_axis(max_thrust_n: tuple[float, ...]) -> Array:
-    """max_thrust_n as a read-only array, made once per vehicle (the divisor of every setpoint)."""
-    divisor = np.asarray(max_thrust_n, dtype=float)
-    divisor.setflags(write=False)
-    return divisor
-
-
-def _normalised_frd(force_ned_n: Array, yaw_deg: float, max_thrust_n: Sequence[float]) -> Array:
-    """The NED force in the body FRD of the level attitude at yaw_deg, divided per axis by max_thrust_n."""
-    _, rotation = _level(float(yaw_deg))
-    force_frd = rotation.T @ force_ned_n  # frames.ned_to_frd(., q), its matrix made once
-    return force_frd / _per_axis(tuple(map(float, max_thrust_n)))
+def level_frame(yaw_deg: float, max_thrust_n: tuple[float, ...]) -> LevelFrame:
+    """The :class:`LevelFrame` of ENU heading yaw_deg and the vehicle's thrust limits (N per body FRD axis)."""
+    q = _level(float(yaw_deg))
+    w, x, y, z = q.tolist()
+    lx, ly, lz = max_thrust_n
+    return LevelFrame((w, x, y, z), tuple(frames.quaternion_to_matrix(q).T.ravel().tolist()),
+                      (float(lx), float(ly), float(lz)))
 
 
 def force_to_thrust_body(force_enu_n: Array, yaw_deg: float, max_thrust_n: Sequence[float]) -> tuple[Array, Array]:
@@ -86,7 +105,8 @@ def force_to_thrust_body(force_enu_n: Array, yaw_deg: float, max_thrust_n: Seque
 
     Not clipped: a component beyond -1..1 means the force exceeds the vehicle's configured thrust.
     """
-    return _level(float(yaw_deg))[0].copy(), _normalised_frd(frames.enu_to_ned(force_enu_n), yaw_deg, max_thrust_n)
+    frame = level_frame(float(yaw_deg), tuple(map(float, max_thrust_n)))
+    return np.array(frame.q_wxyz), np.array(frame.normalised(np.asarray(force_enu_n, dtype=float))[1])
 
 
 def thrust_body_to_force_ned(q_wxyz: Array, thrust_body: Array, max_thrust_n: Sequence[float] | Array) -> Array:
@@ -201,24 +221,25 @@ def thrust_body_fields(force_enu_n: Array, yaw_deg: float, max_thrust_n: Sequenc
     """SET_ATTITUDE_TARGET (mask 39) as the values of its payload (wire order: no message object, the app's
     setpoint of every step); with the force in NED, the thrust_body it carries (clipped to -1..1) and the one
     before the clip (a component beyond -1..1: the force exceeds the vehicle's thrust)."""
-    force_ned = frames.enu_to_ned(force_enu_n)
-    thrust_body = _normalised_frd(force_ned, yaw_deg, max_thrust_n)
-    a, b, c = thrust_body.tolist()
-    if -1.0 <= a <= 1.0 and -1.0 <= b <= 1.0 and -1.0 <= c <= 1.0:
-        clipped = thrust_body  # np.clip would leave every value as it is
-    else:
-        clipped = np.clip(thrust_body, -1.0, 1.0)
-        a, b, c = clipped.tolist()
-    values = (int(time_boot_ms) & 0xFFFFFFFF, *_level_values(float(yaw_deg)), 0.0, 0.0, 0.0,
-              min(1.0, math.sqrt(clipped.dot(clipped))), target_system, target_component,
-              px4.ATTITUDE_THRUST_BODY_MASK, a, b, c)
-    return Fields(SetAttitudeTargetThrustBody, values), force_ned, clipped, thrust_body
+    frame = level_frame(float(yaw_deg), tuple(map(float, max_thrust_n)))
+    fields, force_ned, clipped, unclipped = _thrust_body(frame, np.asarray(force_enu_n, dtype=float), time_boot_ms,
+                                                         target_system, target_component)
+    return fields, np.array(force_ned), np.array(clipped), np.array(unclipped)
 
 
-@functools.lru_cache(maxsize=16)
-def _level_values(yaw_deg: float) -> tuple[float, ...]:
-    """The level attitude's quaternion as floats (the setpoint's q field)."""
-    return tuple(_level(yaw_deg)[0].tolist())
+def _thrust_body(frame: LevelFrame, force_enu_n: Array, time_boot_ms: int, target_system: int,
+                 target_component: int) -> tuple[Fields, Vector3, Vector3, Vector3]:
+    """:func:`thrust_body_fields` in the level frame, its vectors as floats."""
+    force_ned, unclipped = frame.normalised(force_enu_n)
+    a, b, c = unclipped
+    if not (-1.0 <= a <= 1.0 and -1.0 <= b <= 1.0 and -1.0 <= c <= 1.0):  # np.clip's values (NaN stays NaN)
+        a = -1.0 if a < -1.0 else 1.0 if a > 1.0 else a
+        b = -1.0 if b < -1.0 else 1.0 if b > 1.0 else b
+        c = -1.0 if c < -1.0 else 1.0 if c > 1.0 else c
+    qw, qx, qy, qz = frame.q_wxyz
+    values = (int(time_boot_ms) & 0xFFFFFFFF, qw, qx, qy, qz, 0.0, 0.0, 0.0, min(1.0, math.sqrt(a * a + b * b + c * c)),
+              target_system, target_component, px4.ATTITUDE_THRUST_BODY_MASK, a, b, c)
+    return Fields(SetAttitudeTargetThrustBody, values), force_ned, (a, b, c), unclipped
 
 
 def thrust_body_setpoint(force_enu_n: Array, yaw_deg: float, max_thrust_n: Sequence[float], time_boot_ms: int,
@@ -299,6 +320,11 @@ class ThrustBodyOutput:
     max_thrust_n: tuple[float, float, float]
     name: str = "thrust_body"
 
+    @functools.cached_property
+    def frame(self) -> LevelFrame:
+        """The level frame every setpoint of this output is computed in."""
+        return level_frame(float(self.yaw_deg), tuple(map(float, self.max_thrust_n)))
+
     def setpoint(self, demand: Array | Demand, time_boot_ms: int,
                  target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]:
         force_enu_n = as_demand(demand).command_enu_n
@@ -308,9 +334,14 @@ class ThrustBodyOutput:
     def fields(self, demand: Array | Demand, time_boot_ms: int,
                target: tuple[int, int]) -> tuple[Fields, Sent, Array]:
         """:meth:`setpoint` as the payload's values (the same bytes on the wire), and thrust_body before the clip."""
-        fields, force_ned, clipped, unclipped = thrust_body_fields(as_demand(demand).command_enu_n, self.yaw_deg,
-                                                                   self.max_thrust_n, time_boot_ms, *target)
-        return fields, Sent(force_ned, clipped), unclipped
+        fields, force_ned, clipped, unclipped = _thrust_body(self.frame, as_demand(demand).command_enu_n,
+                                                             time_boot_ms, *target)
+        return fields, Sent(np.array(force_ned), np.array(clipped)), np.array(unclipped)
+
+    def payload(self, demand: Array | Demand, time_boot_ms: int, target: tuple[int, int]) -> Fields:
+        """The payload's values of :meth:`fields` alone (the offline loop's setpoint of every period, which keeps
+        no record of what was sent)."""
+        return _thrust_body(self.frame, as_demand(demand).command_enu_n, time_boot_ms, *target)[0]
 
 
 @dataclass(frozen=True)
