@@ -24,23 +24,19 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
-import matplotlib
+import numpy as np
+from numpy.typing import NDArray
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from offboard.log.reader import FlightData, load  # noqa: E402
-from offboard.log.schema import samples_from_columns  # noqa: E402
-from offboard.metrics import RMS_WINDOW_S, compute_metrics, rms_window_text  # noqa: E402
+from offboard.log.reader import FlightData, load
+from offboard.log.schema import samples_from_columns
+from offboard.metrics import RMS_WINDOW_S, compute_metrics, rms_window_text
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
     from matplotlib.typing import RcKeyType
     from mpl_toolkits.mplot3d import Axes3D
 
@@ -49,6 +45,17 @@ AXES = ("x (East)", "y (North)", "z (Up)")
 AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
 STYLE: dict[RcKeyType, Any] = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
                                "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 110, "savefig.dpi": 130}
+
+
+def _pyplot() -> ModuleType:
+    """matplotlib.pyplot on the Agg backend, imported on first use: the metrics need no plotting library, and its
+    import is about half a second of a command's start-up."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def metrics_of(data: FlightData) -> dict[str, Any]:
@@ -225,12 +232,12 @@ def _draw_estimates(axes: Sequence[Axes], data: FlightData) -> None:
 
 def _save(fig: Figure, path: Path, dpi: float | None = None) -> Path:
     fig.savefig(path, dpi=dpi or "figure")
-    plt.close(fig)
+    _pyplot().close(fig)
     return path
 
 
 def _single(title: str, figsize: tuple[float, float], draw: Callable[[Axes], None]) -> Figure:
-    fig, ax = plt.subplots(figsize=figsize, layout="constrained")
+    fig, ax = _pyplot().subplots(figsize=figsize, layout="constrained")
     draw(ax)
     fig.suptitle(title)
     return fig
@@ -238,7 +245,7 @@ def _single(title: str, figsize: tuple[float, float], draw: Callable[[Axes], Non
 
 def _estimates_figure(data: FlightData, title: str) -> Figure:
     """2 x 2 panels on one time axis; each estimate keeps its own y scale, with its tick labels."""
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True, layout="constrained")
+    fig, axes = _pyplot().subplots(2, 2, figsize=(10, 6.5), sharex=True, layout="constrained")
     _draw_estimates(axes.ravel(), data)
     for ax in axes[0]:  # the shared time axis is labelled once, below
         ax.set_xlabel("")
@@ -248,7 +255,7 @@ def _estimates_figure(data: FlightData, title: str) -> Figure:
 
 def _summary_figure(data: FlightData, eq: tuple[Array, Array] | str, metrics: dict[str, Any]) -> Figure:
     """The one page, on a fixed grid (a layout engine would measure every text once more before drawing)."""
-    fig = plt.figure(figsize=(18, 10.5))
+    fig = _pyplot().figure(figsize=(18, 10.5))
     grid = fig.add_gridspec(3, 5, left=0.04, right=0.99, bottom=0.05, top=0.93, wspace=0.3, hspace=0.38)
     _draw_path(fig.add_subplot(grid[0:2, 0:2], projection="3d"), data)
     _draw_error(fig.add_subplot(grid[0, 2:5]), data, eq, metrics)
@@ -265,11 +272,11 @@ def build_figures(data: FlightData, eq: tuple[Array, Array] | str | None = None)
     eq = equilibrium_of(data) if eq is None else eq
     metrics = metrics_of(data)
     title = _title(data)
-    with plt.rc_context(STYLE):
-        path_fig = plt.figure(figsize=(7.5, 6.5), layout="constrained")
+    with _pyplot().rc_context(STYLE):
+        path_fig = _pyplot().figure(figsize=(7.5, 6.5), layout="constrained")
         _draw_path(path_fig.add_subplot(projection="3d"), data)
         path_fig.suptitle(title)
-        inputs_fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True, layout="constrained")
+        inputs_fig, axes = _pyplot().subplots(3, 1, figsize=(8, 7), sharex=True, layout="constrained")
         _draw_inputs(list(axes), data, eq)
         inputs_fig.suptitle(title)
         return {"path_3d": path_fig, "inputs": inputs_fig,
@@ -296,7 +303,7 @@ def summary(data: FlightData, png: str | Path, eq: tuple[Array, Array] | str | N
     """One page: 3-D path, error, inputs, tension, and the four estimates (what `fly` puts beside its log).
     ``metrics``: the flight's (needed when data is a decimated load; default: recomputed from data)."""
     eq = equilibrium_of(data) if eq is None else eq
-    with plt.rc_context(STYLE):
+    with _pyplot().rc_context(STYLE):
         return _save(_summary_figure(data, eq, metrics_of(data) if metrics is None else metrics), Path(png), dpi=100)
 
 
@@ -334,9 +341,9 @@ def review_overlay(log_paths: Sequence[str | Path], plots_dir: str | Path) -> li
     names = [f.name for f in flights]
     out = Path(plots_dir)
     out.mkdir(parents=True, exist_ok=True)
-    colors = plt.get_cmap("viridis")(np.linspace(0.0, 0.85, max(len(flights), 1)))
-    with plt.rc_context(STYLE):
-        fig, ax = plt.subplots(figsize=(8, 4.5), layout="constrained")
+    colors = _pyplot().get_cmap("viridis")(np.linspace(0.0, 0.85, max(len(flights), 1)))
+    with _pyplot().rc_context(STYLE):
+        fig, ax = _pyplot().subplots(figsize=(8, 4.5), layout="constrained")
         spans = []
         for data, color in zip(flights, colors):
             error = np.linalg.norm(data.z[:, 0:3] - data.jet[:, 0, :], axis=1)
@@ -348,7 +355,7 @@ def review_overlay(log_paths: Sequence[str | Path], plots_dir: str | Path) -> li
         ax.set_title("Tracking error, overlaid")
         ax.legend()
         first = _save(fig, out / "overlay_error.png")
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharex=True, layout="constrained")
+        fig, axes = _pyplot().subplots(1, 2, figsize=(11, 4.5), sharex=True, layout="constrained")
         for data, color in zip(flights, colors):
             for ax, index, truth, name in ((axes[0], 0, data.d_true, r"\hat d_T - d"),
                                            (axes[1], 1, data.D_true, r"\hat D_T - D")):

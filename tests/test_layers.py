@@ -107,3 +107,14 @@ def test_the_emulated_autopilot_loads_no_casadi_and_no_app() -> None:
     loaded = loaded_after("import sim_bridge.autopilot")
     assert "casadi" not in loaded
     assert {m for m in loaded if m.startswith("offboard.")} <= {m for m in loaded if m.startswith("offboard.kernel")}
+
+
+def test_commands_import_no_plotting_and_no_integrator_until_they_use_them() -> None:
+    """matplotlib (about 0.5 s to import) and scipy's integrators and optimisers (0.4 s) load where a figure is
+    drawn or the continuous loop runs, not with the command's modules (start-up of check, sim --rate, fly, review
+    --metrics)."""
+    for statement in ("import offboard.cli", "import offboard.review", "import offboard.sim.command",
+                      "import offboard.preflight", "import offboard.fly.app", "import offboard.sim.closed_loop"):
+        heavy = {m for m in loaded_after(statement) if m.split(".")[0] == "matplotlib"
+                 or m.startswith(("scipy.integrate", "scipy.optimize", "scipy.signal"))}
+        assert not heavy, (statement, sorted(heavy)[:5])
