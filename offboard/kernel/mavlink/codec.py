@@ -80,6 +80,7 @@ def _extension_bytes(msg: mavlink.MAVLink_message, offset: int, size: int) -> by
 
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
+_SCAN_HEAD = struct.Struct("<xBB4xHB")    # payload length, incompatibility flags, message id (low 16, high 8 bits)
 _SIGNATURE_HEAD = struct.Struct("<BQ")   # link id, then the 48-bit timestamp (the first 7 bytes are sent)
 SIGNATURE_LEN = 13                       # link id (1), timestamp (6), signature (6)
 SIGNATURE_REFUSED = "Invalid signature"  # pymavlink's reason for a frame a keyed receiver refuses
@@ -227,6 +228,7 @@ class FastType:
         self.cls, self.msg_id, self.extra = cls, int(cls.id), _EXTRA[cls.crc_extra]
         self.base_size = base.size
         self.size = base.size + (extension.size if extension is not None else 0)
+        self.zeros = bytes(self.size)  # a truncated payload's fill
         self.unpacker, self.extension = base, extension
         names = [name for name in cls.fieldnames if name != "thrust_body"]
         fields = self._slices(cls, names)
@@ -318,7 +320,7 @@ class FastType:
         building it."""
         if mlen >= self.size:
             return self.packer.unpack_from(data, start + 10)
-        return self.packer.unpack(data[start + 10:start + 10 + mlen] + bytes(self.size - mlen))
+        return self.packer.unpack_from(data[start + 10:start + 10 + mlen] + self.zeros)  # zero-filled past mlen
 
     def fields_of(self, msg: mavlink.MAVLink_message) -> tuple[Any, ...]:
         """A message's values in wire order (arrays flattened, the extension last): :meth:`values` of its frame."""
@@ -427,28 +429,29 @@ def scan_fast(codec: Codec, data: bytes) -> tuple[list[Scanned], int]:
     """
     if codec.callback is not None or codec.buf_len() > 0:
         return [], 0
-    key, mcrf4xx = codec.signing.secret_key, _MCRF4XX
+    signing, mcrf4xx = codec.signing, _MCRF4XX
+    keyed = signing.secret_key is not None
     scanned: list[Scanned] = []
-    i, n, view = 0, len(data), memoryview(data)
+    i, n = 0, len(data)
     while n - i >= 12 and data[i] == mavlink.PROTOCOL_MARKER_V2:
-        mlen, incompat = data[i + 1], data[i + 2]
-        fast = FAST_TYPES.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+        mlen, incompat, id_low, id_high = _SCAN_HEAD.unpack_from(data, i)
+        fast = FAST_TYPES.get(id_low | id_high << 16)
         if fast is None or incompat & ~mavlink.MAVLINK_IFLAG_SIGNED:
             break
         crc_at = i + 10 + mlen
         end = crc_at + (2 + SIGNATURE_LEN if incompat else 2)
         if end > n:
             break
-        if (crc16(view[i + 1:crc_at], fast.extra) if mcrf4xx is None else mcrf4xx(fast.extra, mcrf4xx(
-                view[i + 1:crc_at], 0xFFFF))) != data[crc_at] | data[crc_at + 1] << 8:
+        body = data[i + 1:crc_at]  # header and payload; the CRC runs over them, then over CRC_EXTRA
+        crc = crc16(body, fast.extra) if mcrf4xx is None else mcrf4xx(body + fast.extra, 0xFFFF)
+        if crc != data[crc_at] | data[crc_at + 1] << 8:
             break
-        if key is not None and not (incompat and codec.check_signature(bytearray(view[i:end]), data[i + 5],
-                                                                       data[i + 6])):
-            break  # pymavlink refuses it (and counts it): its parse takes over from here
+        if keyed:
+            if not (incompat and codec.check_signature(bytearray(data[i:end]), data[i + 5], data[i + 6])):
+                break  # pymavlink refuses it (and counts it): its parse takes over from here
+            signing.goodsig_count += 1
         if incompat:
-            codec.signing.sig_count += 1
-        if key is not None:
-            codec.signing.goodsig_count += 1
+            signing.sig_count += 1
         scanned.append((fast, i, end, mlen, incompat))
         i = end
     codec.total_bytes_received += i
