@@ -200,8 +200,10 @@ def _peak_mb(pid: int) -> float:
 
 
 def whole_run(name: str, argv: list[str], flight_s: float) -> tuple[Figure, float]:
-    """A ``slungload`` command as its own process: wall time and real-time factor, and the peak memory (MB) of the
-    largest process it was (for ``fly``: the app or the bridge)."""
+    """A ``slungload`` command as its own process: wall time and real-time factor, those of the run inside it (its
+    metrics' wall_s and realtime_factor: ``simulate()`` for ``sim``, t = 0 to the last record for ``fly``; without
+    the start-up, the pre-stream and the figure), and the peak memory (MB) of the largest process it was (for
+    ``fly``: the app or the bridge)."""
     with tempfile.TemporaryDirectory() as tmp, open(Path(tmp) / "stderr", "w+") as err:
         start = time.perf_counter()
         child = subprocess.Popen([sys.executable, "-m", "offboard.cli", *argv, "--quiet", "--log", "b.mcap",
@@ -213,9 +215,12 @@ def whole_run(name: str, argv: list[str], flight_s: float) -> tuple[Figure, floa
         wall = time.perf_counter() - start
         err.seek(0)
         last = err.read().strip().splitlines()[-1:]
-    if child.returncode != 0:
-        return Figure(name, float("nan"), None, "s", f"failed (exit {child.returncode}): {' '.join(last)}"), peak_mb
-    return Figure(name, wall, None, "s", f"{flight_s / wall:.1f}x real time; peak memory {peak_mb:.0f} MB"), peak_mb
+        if child.returncode != 0:
+            return Figure(name, float("nan"), None, "s", f"failed (exit {child.returncode}): {' '.join(last)}"), peak_mb
+        run = json.loads((Path(tmp) / "b.json").read_text())
+    note = (f"{flight_s / wall:.1f}x real time (the run {run['wall_s']:.2f} s, {run['realtime_factor']:.1f}x); "
+            f"peak memory {peak_mb:.0f} MB")
+    return Figure(name, wall, None, "s", note), peak_mb
 
 
 def peak_memory(children_mb: list[float] | None) -> list[Figure]:
