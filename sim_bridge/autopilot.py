@@ -75,7 +75,7 @@ from pymavlink.dialects.v20 import common as MAV
 
 from offboard.kernel import frames
 from offboard.kernel.mavlink import px4, setpoints
-from offboard.kernel.mavlink.codec import Codec, FastType, FramePacker
+from offboard.kernel.mavlink.codec import Codec, FastType, FramePacker, parse_datagram, scan_fast
 from offboard.kernel.mission import Mission
 from offboard.kernel.model import GRAVITY_M_S2
 from sim_bridge.parameters import Parameters, of_mission, retuned
@@ -140,7 +140,6 @@ ZERO_OFFSET_Q = (0.0, 0.0, 0.0, 0.0)   # ATTITUDE_QUATERNION's repr_offset_q
 RATE_IGNORE_BITS = (MAV.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,  # body roll, pitch, yaw rates ignored
                     MAV.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
                     MAV.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
-ALL_RATES_IGNORED = sum(RATE_IGNORE_BITS)
 ATTITUDE_IGNORE = MAV.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 
 
@@ -327,6 +326,22 @@ class Autopilot:
         else:
             self._untrusted(source)
         return self.drain()
+
+    def handle_datagram(self, parser: Codec, data: bytes) -> list[bytes]:
+        """:meth:`handle` of every message of a datagram read with ``parser``; the frames they cause, in order. A
+        datagram of fast frames only (every lockstep answer) is taken frame by frame from its bytes
+        (:meth:`handle_frame`), anything else as pymavlink parses it. The bridge's server takes datagrams so too,
+        counting each message for its link (:meth:`sim_bridge.server.Bridge._parse`)."""
+        scanned, start = scan_fast(parser, data)
+        frames: list[bytes] = []
+        if scanned and start == len(data):
+            signed = parser.signing.secret_key is not None
+            for fast, begin, end, mlen, incompat in scanned:
+                frames += self.handle_frame(fast, data, begin, end, mlen, incompat, signed)
+            return frames
+        for msg in parse_datagram(parser, data).messages:
+            frames += self.handle(msg)
+        return frames
 
     def _untrusted(self, system: int) -> None:
         self.untrusted_commands += 1
@@ -528,7 +543,7 @@ class Autopilot:
         if abs(x) > largest or abs(y) > largest or abs(z) > largest:
             self._refuse("thrust_range", "attitude setpoint refused: thrust beyond -1..1")
             return
-        if mask & ALL_RATES_IGNORED == ALL_RATES_IGNORED:  # no body rate used (thrust_body's setpoint)
+        if mask & setpoints.ATTITUDE_THRUST_MASK == setpoints.ATTITUDE_THRUST_MASK:  # no body rate (thrust_body's)
             roll = pitch = yaw = 0.0
         else:
             roll_ignored, pitch_ignored, yaw_ignored = RATE_IGNORE_BITS  # the ignored axes' rates are zero
@@ -598,11 +613,10 @@ class Autopilot:
     # ---- one step ------------------------------------------------------------------------------------------
     def tick(self) -> list[bytes]:
         """Advance the clock one step (the physics too, once flying); return the frames due at the new time."""
-        k, t0_k = self.k, self.t0_k
-        if t0_k is not None and k >= t0_k and not self.frozen:  # flying, at t = (k - t0_k) dt
+        if self.flying:
             self._check_offboard_loss()
             demand = self._demand()
-            w_load, w_vehicle = self.wind.forces((k - t0_k) * self.dt)
+            w_load, w_vehicle = self.wind.forces(self.time_s)
             try:
                 self.vehicle.step(self.dt, demand, self.plant, w_load, w_vehicle)
             except PlantError as exc:  # the emulated world cannot go on: freeze it, as a crash would, and say why
@@ -683,7 +697,7 @@ class Autopilot:
 
     def _stamp(self) -> None:
         """The boot time (us, ms) the telemetry builders stamp their messages with: now's."""
-        boot_us = self.k * self.step_us
+        boot_us = self.boot_us
         self._stamp_us, self._stamp_ms = boot_us, boot_us // 1000
 
     def _complete_sample(self, vehicle_sent: bool, load_sent: bool) -> bool:

@@ -58,13 +58,13 @@ MAX_EVALUATIONS_PER_STEP = 200_000
 FIXED_STEP_ERROR_TOL = 1e-9
 
 
-
 def _solve_ivp(*args: Any, **kwargs: Any) -> Any:
     """scipy's solve_ivp, imported where the event path first needs it: importing scipy.integrate takes about half a
     second, and the taut flight of every step is the compiled step's."""
     from scipy.integrate import solve_ivp
 
     return solve_ivp(*args, **kwargs)
+
 
 class PlantError(SlungloadError, ValueError):
     """A parameter, state or input the plant cannot represent."""

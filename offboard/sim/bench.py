@@ -43,7 +43,7 @@ from offboard.control.period import ControlPeriod
 from offboard.kernel import mission as mission_mod
 from offboard.kernel import trajectory
 from offboard.kernel.mavlink import setpoints
-from offboard.kernel.mavlink.codec import Codec, parse_datagram, scan_fast
+from offboard.kernel.mavlink.codec import Codec
 from offboard.log.schema import LinkHealth, LogSample
 from offboard.log.writer import FlightLog
 from offboard.sim import closed_loop, comparison
@@ -129,15 +129,7 @@ def bridge_step(m: mission_mod.Mission, calls: int) -> Figure:
         return peer.frame(msg)
 
     def handle(data: bytes) -> None:
-        """As the bridge's server takes a datagram (sim_bridge.server.Bridge._parse): one of fast frames only (every
-        lockstep answer) frame by frame from the bytes, anything else decoded."""
-        scanned, start = scan_fast(parser, data)
-        if scanned and start == len(data):
-            for fast, begin, end, mlen, incompat in scanned:
-                ap.handle_frame(fast, data, begin, end, mlen, incompat, False)
-            return
-        for msg in parse_datagram(parser, data).messages:
-            ap.handle(msg)
+        ap.handle_datagram(parser, data)
 
     for _ in range(5):
         handle(answer())

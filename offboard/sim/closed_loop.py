@@ -50,7 +50,7 @@ from offboard.control.period import BALL_TOLERANCE, ControlPeriod, OutOfDomain, 
 from offboard.control.sample import Schedule, evaluate_many
 from offboard.kernel import mission as mission_mod
 from offboard.kernel import trajectory
-from offboard.kernel.mavlink.codec import Codec, Fields, parse_datagram, scan_fast
+from offboard.kernel.mavlink.codec import Codec, Fields
 from offboard.kernel.mavlink.setpoints import Demand, ThrustBodyOutput, output_mode
 from offboard.kernel.model import disturbances, tension
 from sim_bridge import scenario
@@ -485,16 +485,8 @@ class _EmulatedAutopilot:
         return self.autopilot.dt
 
     def _send(self, msg: mavlink.MAVLink_message | Fields) -> None:
-        """Pack msg as the app does and hand the bytes to the autopilot as the bridge does: a fast frame straight
-        (:meth:`sim_bridge.autopilot.Autopilot.handle_frame`), anything else parsed."""
-        data = self.codec.frame(msg)
-        scanned, start = scan_fast(self.parser, data)
-        if scanned and start == len(data):
-            for fast, begin, end, mlen, incompat in scanned:
-                self.autopilot.handle_frame(fast, data, begin, end, mlen, incompat, False)
-            return
-        for parsed in parse_datagram(self.parser, data).messages:
-            self.autopilot.handle(parsed)
+        """Pack msg as the app does and hand the bytes to the autopilot as the bridge does."""
+        self.autopilot.handle_datagram(self.parser, self.codec.frame(msg))
 
     def _setpoint(self, u: Array | Demand) -> mavlink.MAVLink_message | Fields:
         """The output mode's setpoint of u, as the app builds it (thrust_body: the payload's values, the same
