@@ -237,8 +237,7 @@ def test_a_disk_that_fills_in_flight_stops_the_logs_not_the_flight(tmp_path, mon
     monkeypatch.setattr(link, "Tlog", disk.tlog())
 
     async def fill(bridge: MemoryBridge) -> None:
-        while bridge.autopilot.time_s < 1.0:
-            await asyncio.sleep(0.005)
+        await bridge.until(1.0)
         disk.full = True
 
     m = mission_mod.load(None, ["sim.duration_s=3.0"])

@@ -252,8 +252,7 @@ def test_a_datagram_stamped_10000_s_does_not_end_the_mission(tmp_path):
     autopilot's own ids, at t = 1 s. Before: "mission complete" (exit 0). Now: a stamp that jumps ahead is
     implausible (exit 3), and the flight does not end as a success."""
     async def forge(bridge: MemoryBridge) -> None:
-        while bridge.autopilot.time_s < 1.0:
-            await asyncio.sleep(0.005)
+        await bridge.until(1.0)
         frames_ = b""
         for component in (1, 25):
             frames_ += Codec(1, component).frame(mavlink.MAVLink_odometry_message(

@@ -38,6 +38,24 @@ class MemoryBridge:
         self.link: link.Link | None = None
         self.answering = True       # False: the bridge goes silent (a dead autopilot)
         self.received = 0
+        self._waits: list[tuple[float, asyncio.Future[None]]] = []   # (flight time, its waiter): until()
+
+    async def until(self, t_s: float) -> None:
+        """Return once the flight's clock has reached t_s: the step that reaches it wakes the waiter before the
+        next step, so what a test does then happens at that step on a fast machine or a slow one (a wall-clock
+        poll would let the lockstep flight run on by as much as the machine does in the poll's period)."""
+        if self.autopilot.time_s >= t_s:
+            return
+        future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._waits.append((t_s, future))
+        await future
+
+    def _wake(self) -> None:
+        t = self.autopilot.time_s
+        for wait in [w for w in self._waits if t >= w[0]]:
+            self._waits.remove(wait)
+            if not wait[1].done():
+                wait[1].set_result(None)
 
     # the transport the app's link writes to
     def sendto(self, data: bytes, addr: object = None) -> None:
@@ -61,6 +79,7 @@ class MemoryBridge:
         ap = self.autopilot
         while self.answering:
             self._deliver(ap.tick())
+            self._wake()
             if not ap.offboard_flight:
                 if ap.t0_boot_ms is None:
                     await asyncio.sleep(0)  # the app's answer, if it streams, comes on this turn of the loop
@@ -115,8 +134,7 @@ def test_a_flight_in_memory_is_the_sampled_simulation_to_float32(tmp_path):
 @pytest.mark.slow
 def test_the_autopilot_going_silent_in_flight_is_a_failsafe(tmp_path):
     async def silence(bridge: MemoryBridge) -> None:
-        while bridge.autopilot.time_s < 1.0:
-            await asyncio.sleep(0.01)
+        await bridge.until(1.0)
         bridge.answering = False
 
     m = mission_mod.load(None, ["sim.duration_s=5.0"])
@@ -127,8 +145,7 @@ def test_the_autopilot_going_silent_in_flight_is_a_failsafe(tmp_path):
 
 def test_the_autopilot_leaving_offboard_is_a_failsafe(tmp_path):
     async def take_over(bridge: MemoryBridge) -> None:   # a ground station switches to HOLD at t = 1 s
-        while bridge.autopilot.time_s < 1.0:
-            await asyncio.sleep(0.01)
+        await bridge.until(1.0)
         station = Codec(255, 190)
         bridge.sendto(station.frame(mavlink.MAVLink_command_long_message(
             1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *px4.MODE_HOLD,

@@ -71,8 +71,7 @@ def test_a_failsafe_is_printed_when_it_happens_then_hold_and_disarm(tmp_path: Pa
 
         async def run(self) -> None:
             watch = asyncio.create_task(super().run())
-            while self.autopilot.time_s < 0.5:
-                await asyncio.sleep(0.01)
+            await self.until(0.5)
             self.answering = False
             await watch
 
