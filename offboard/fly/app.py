@@ -620,7 +620,7 @@ async def fly(m: mission_mod.Mission, url: str, *, load_url: str | None = None, 
     log.on_error = _host_fault(host_faults, log, f"the flight log {log_path}")
     tlog.on_error = _host_fault(host_faults, log, f"the tlog {log_path.with_suffix('.tlog')}")
     for channel in filter(None, (vehicle_link, load_link)):
-        channel.recorder = tlog.write
+        channel.recorder = tlog
     exit_code, failsafe = 0, None
     try:
         flight = Flight(m, vehicle_link, load_link, log, hand_back=hand_back, truth=truth,

@@ -27,10 +27,10 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -49,10 +49,18 @@ def heartbeat_onboard() -> mavlink.MAVLink_heartbeat_message:
                                              0, 0, mavlink.MAV_STATE_ACTIVE, 3)
 
 
+class Recorder(Protocol):
+    """Where a link copies every frame it receives and sends (:class:`Tlog`)."""
+
+    def write(self, frame: bytes) -> None: ...
+
+    def write_frames(self, data: bytes, spans: Sequence[tuple[int, int]]) -> None: ...
+
+
 class Tlog:
     """The raw MAVLink stream as a telemetry log (.tlog), for MAVLink tools (pymavlink's mavlogdump, MAVExplorer,
     QGroundControl): each frame, in or out, preceded by its wall-clock time in microseconds since the Unix
-    epoch as a big-endian uint64. Use ``link.recorder = tlog.write``.
+    epoch as a big-endian uint64. Use ``link.recorder = tlog``.
 
     Fails soft: a write the system refuses (a full disk) closes the file where it is (every whole frame before
     it stays readable), keeps the reason in ``error`` and tells ``on_error(reason)`` once; the link, which calls
@@ -67,9 +75,23 @@ class Tlog:
         self.bytes = 0
 
     def write(self, frame: bytes) -> None:
+        """One frame, stamped now."""
+        self._put(self._stamp.pack(time.time_ns() // 1000) + frame)
+
+    def write_frames(self, data: bytes, spans: Sequence[tuple[int, int]]) -> None:
+        """The whole frames data[begin:end] of one datagram, each under the same stamp (they came together), in
+        one write."""
         if self._file is None:
             return
-        record = self._stamp.pack(time.time_ns() // 1000) + frame
+        stamp, view = self._stamp.pack(time.time_ns() // 1000), memoryview(data)
+        parts: list[bytes | memoryview] = []
+        for begin, end in spans:
+            parts += (stamp, view[begin:end])
+        self._put(b"".join(parts))
+
+    def _put(self, record: bytes) -> None:
+        if self._file is None:
+            return
         try:
             self._file.write(record)
         except OSError as exc:
@@ -173,7 +195,7 @@ class Link:
         self._key: bytes | None = None
         self._serial: _Serial | None = None
         self._callbacks: list[tuple[Callback, Mapping[int, FieldsCallback] | None]] = []
-        self.recorder: Callable[[bytes], None] | None = None  # every frame in and out, e.g. Tlog.write
+        self.recorder: Recorder | None = None  # every frame in and out, e.g. a Tlog
         self.spin_s = 0.0  # lockstep: after a send, spin this long at most for the answer (see the module docstring)
         self._spinning: asyncio.Handle | None = None
         self._closed = False
@@ -251,12 +273,13 @@ class Link:
         scanned, start = scan_fast(codec, data)
         if scanned and start == len(data):
             signed = codec.signing.secret_key is not None
+            if self.recorder is not None:
+                self.recorder.write_frames(data, [(begin, end) for _, begin, end, _, _ in scanned])
+            callbacks = list(self._callbacks)  # handlers run synchronously: none subscribes within a datagram
             for fast, begin, end, mlen, incompat in scanned:
                 self.stats.rx += 1
-                if self.recorder is not None:
-                    self.recorder(data[begin:end])
                 built: mavlink.MAVLink_message | None = None
-                for callback, fields in list(self._callbacks):
+                for callback, fields in callbacks:
                     try:
                         handler = fields.get(fast.msg_id) if fields is not None else None
                         if handler is not None:
@@ -276,7 +299,7 @@ class Link:
         for msg in parsed.messages:
             self.stats.rx += 1
             if self.recorder is not None:
-                self.recorder(bytes(msg.get_msgbuf()))
+                self.recorder.write(bytes(msg.get_msgbuf()))
             for callback, fields in list(self._callbacks):
                 try:
                     handler = fields.get(msg.get_msgId()) if fields is not None else None
@@ -346,7 +369,7 @@ class Link:
             raise LinkError("the link is closed")
         data = self.codec.frame(msg)
         if self.recorder is not None:
-            self.recorder(data)
+            self.recorder.write(data)
         if self._serial is not None:
             self._serial.outgoing.put(data)
         elif self._port is not None:
