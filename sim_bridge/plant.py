@@ -267,6 +267,8 @@ def taut_step_function() -> ca.Function:
     """
     import casadi as ca  # here, not at the top: importing the emulated autopilot loads no CasADi (test_layers)
 
+    from offboard.kernel.compiled import GRAPH_OPTIONS
+
     x = ca.SX.sym("x", STEP_INPUTS)
     c, u0, lag, w, W, h = x[12:15], x[15:18], x[18], x[19:22], x[22:25], x[25]
     M, m, l, g, alpha = (x[26 + i] for i in range(5))
@@ -298,7 +300,7 @@ def taut_step_function() -> ca.Function:
     end = _project_symbolic(raw, M, m, l)
     outputs = ca.vertcat(end, ca.norm_2(error), tension_of(y0, u0), tension_of(end, force(h)),
                          ca.fabs(ca.norm_2(raw[3:6] - raw[0:3]) - l))
-    return ca.Function("slungload_taut_step", [x], [outputs])
+    return ca.Function("slungload_taut_step", [x], [outputs], GRAPH_OPTIONS)
 
 
 def _project_symbolic(y: ca.SX, M: ca.SX, m: ca.SX, l: ca.SX) -> ca.SX:

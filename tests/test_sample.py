@@ -142,6 +142,49 @@ def test_control_periods_equal_the_composition_and_own_their_arrays(kind: str, r
         np.testing.assert_array_equal(period.jet, jet)
 
 
+def test_the_carried_estimate_equals_the_estimate_passed_in(rng: np.random.Generator) -> None:
+    """xi=None starts from the previous call's xi_next: a run mixing carried and passed estimates (and calls out
+    of the domain) gives the same numbers bit for bit as a twin sample always passed its estimate."""
+    traj = random_trajectory("lemniscate", rng)
+    carried, passed = sample.Sample(COMPILED, traj), sample.Sample(COMPILED, traj)
+    xi = random_estimates(rng)
+    for k in range(200):
+        t, dt, z = 0.01 * k, rng.choice([0.004, 0.02]), random_state(rng)
+        if rng.random() < 0.1:
+            z, fresh = broken(rng, z, random_estimates(rng))
+            xi = fresh
+            given = xi
+        else:
+            given = None if k and rng.random() < 0.8 else xi
+        code = carried(t, z, given, dt)
+        assert passed(t, z, xi, dt) == code
+        np.testing.assert_array_equal(carried.u, passed.u)
+        np.testing.assert_array_equal(carried.xi_next, passed.xi_next)
+        np.testing.assert_array_equal(carried.jet, passed.jet)
+        xi = passed.xi_next.copy()
+
+
+def test_a_control_period_takes_an_estimate_assigned_to_it(rng: np.random.Generator) -> None:
+    """Assigning control.xi replaces the estimate the next period starts from; after an out-of-domain period
+    the next one starts from the estimate kept; each period equals the composition (Controller.step)."""
+    traj = random_trajectory("circle", rng)
+    control, xi = ControlPeriod(COMPILED, traj), np.zeros(12)
+    for k in range(60):
+        t, z = 0.1 * k, random_state(rng)
+        if k % 7 == 3:
+            control.xi = xi = random_estimates(rng)
+        if k % 11 == 5:
+            bad = z.copy()
+            bad[0] = np.nan
+            with pytest.raises(OutOfDomain):
+                control(t, bad, 0.004)
+        period = control(t, z, 0.004)
+        u, xi_next = COMPILED.step(z, xi, traj.jet(t, 4), 0.004)
+        np.testing.assert_array_equal(period.xi, xi)
+        assert relative_gap(period.u, u) <= 1e-10 and relative_gap(control.xi, xi_next) <= 1e-10
+        xi = control.xi
+
+
 def test_without_a_compiler_the_interpreted_sample_is_used(monkeypatch: pytest.MonkeyPatch, tmp_path,
                                                            rng: np.random.Generator) -> None:
     """No C compiler: the controller and its sample are interpreted, nothing is built, and a period still equals

@@ -25,6 +25,7 @@ import casadi as ca
 
 from offboard.control.double_integrator import u_di, v_di, w_di
 from offboard.control.projection import dlog_vbar, log_vbar, project
+from offboard.kernel.compiled import GRAPH_OPTIONS
 
 PARAM_NAMES: tuple[str, ...] = (
     "d_bound", "d_hat_bound", "D_bound", "D_hat_bound", "inv_V_bar_1", "inv_V_bar_2",
@@ -246,7 +247,8 @@ def law_function(printed_73c: bool = False) -> ca.Function:
     args = {**canon, **est}
     T_3, tau_2, xi_dot = inner(*(args[b] for b in X6_BLOCKS), prm)
     u = input_map(canon["n"], canon["omega"], T_3, tau_2, prm)                            # (82)
-    return ca.Function("u_cl", [z, xi, jet, prm], [u, xi_dot], ["z", "xi", "jet", "prm"], ["u", "xi_dot"])
+    return ca.Function("u_cl", [z, xi, jet, prm], [u, xi_dot], ["z", "xi", "jet", "prm"], ["u", "xi_dot"],
+                       GRAPH_OPTIONS)
 
 
 @lru_cache(maxsize=1)

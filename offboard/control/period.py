@@ -80,7 +80,9 @@ class Period:
 
 class ControlPeriod:
     """The sampled law with its estimator state: ``period = control(t, z, dt)``; ``control.xi`` is then the
-    estimate at t + dt. Raises :class:`OutOfDomain` (and leaves xi as it was) outside the law's domain.
+    estimate at t + dt; assign it a new array to replace the estimate (the compiled sample carries the estimate
+    it computed itself, so an edit of ``control.xi`` in place is not seen). Raises :class:`OutOfDomain` (and
+    leaves xi as it was) outside the law's domain.
     ``inner_loop``: step 7 or the rates law (:func:`offboard.control.compensation.inner_loop`), None for a force
     commanded as it is. Without an inner loop, for the four kinds of :mod:`offboard.kernel.trajectory`, a period
     is one call of the compiled sample (:class:`offboard.control.sample.Sample`)."""
@@ -90,6 +92,7 @@ class ControlPeriod:
         self.controller, self.trajectory, self.inner_loop = controller, trajectory, inner_loop
         self.xi = np.zeros(12) if xi0 is None or not controller.gains.estimators else np.asarray(xi0, dtype=float)
         self._sample = Sample(controller, trajectory) if inner_loop is None and symbolic_form(trajectory) else None
+        self._carried: Array | None = None  # the xi the sample holds as its next input (None: copy xi in)
 
     def __call__(self, t: float, z: Array, dt: float, attitude: Array | None = None,
                  rates: Array | None = None) -> Period:
@@ -99,11 +102,12 @@ class ControlPeriod:
         xi = self.xi
         sample = self._sample
         if sample is not None:
-            code = sample(t, z, xi, dt)
+            code = sample(t, z, None if xi is self._carried else xi, dt)
             if code:
+                self._carried = None
                 raise OutOfDomain(reason(code, sample.radii, xi), t)
             u = sample.u.copy()
-            self.xi = sample.xi_next.copy()
+            self.xi = self._carried = sample.xi_next.copy()
             return Period(t, z, xi, sample.jet.copy(), u, Demand(u, HELD_RATE, u), u)
         why = domain_reason(self.controller.gains, z, xi)
         if why is not None:

@@ -17,7 +17,9 @@ estimate (d_T, D_T, d_tau, D_tau) outside its ball beyond :data:`BALL_TOLERANCE`
 from __future__ import annotations
 
 import bisect
+from collections.abc import Callable
 from functools import lru_cache
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -80,7 +82,8 @@ def sample_function(kind: str) -> ca.Function:
     u, xi_dot = law.law_function()(z, xi, jet, prm)
     return ca.Function(f"sample_{kind}", [t, z, xi, dt, q, prm, radii],
                        [u, euler_clip(xi, xi_dot, dt, radii), jet, _domain_code(z, xi, prm, radii)],
-                       ["t", "z", "xi", "dt", "q", "prm", "radii"], ["u", "xi_next", "jet", "code"])
+                       ["t", "z", "xi", "dt", "q", "prm", "radii"], ["u", "xi_next", "jet", "code"],
+                       compiled.GRAPH_OPTIONS)
 
 
 @lru_cache(maxsize=None)
@@ -130,9 +133,11 @@ class Sample:
     """:func:`sample_function` for one controller and trajectory, through preallocated buffers.
 
     ``sample(t, z, xi, dt)`` fills the output arrays ``u``, ``xi_next``, ``jet`` (5 x 3, a view) and returns the
-    domain code; they are overwritten by the next call (copy what must outlive it). Compiled when the
-    controller's law is (else interpreted). Not thread-safe. Raises ValueError for a trajectory without a symbolic
-    form (:func:`offboard.kernel.trajectory.symbolic_form`)."""
+    domain code; they are overwritten by the next call (copy what must outlive it). ``xi=None`` starts from the
+    previous call's ``xi_next`` where it lies: the estimate is carried from period to period without a copy (two
+    buffers whose estimate input and output are swapped, so a call never reads what it writes). Compiled when
+    the controller's law is (else interpreted). Not thread-safe. Raises ValueError for a trajectory without a
+    symbolic form (:func:`offboard.kernel.trajectory.symbolic_form`)."""
 
     def __init__(self, controller: Controller, traj: trajectory.Trajectory) -> None:
         form = trajectory.symbolic_form(traj)
@@ -142,28 +147,46 @@ class Sample:
         self.radii = controller.gains.ball_radii
         function = compiled_sample_function(kind)[0] if controller.compiled else sample_function(kind)
         self.compiled = controller.compiled and compiled_sample_function(kind)[1]
-        self._t, self._z, self._xi, self._dt = np.zeros(1), np.zeros(12), np.zeros(12), np.zeros(1)
+        self._t, self._z, self._dt = np.zeros(1), np.zeros(12), np.zeros(1)
+        self._estimates = (np.zeros(12), np.zeros(12))  # the estimate in and out, swapped by each call
         self._q = form[2][0].copy()
         self._schedule = Schedule(form, [self._q]) if form[1] else None  # None: q is the same for all t
-        self.u, self.xi_next, self._jet, self._code = np.zeros(3), np.zeros(12), np.zeros(15), np.zeros(1)
+        self.u, self._jet, self._code = np.zeros(3), np.zeros(15), np.zeros(1)
         self.jet = self._jet.reshape(5, 3)
-        inputs = (self._t, self._z, self._xi, self._dt, self._q, controller.gains.vector(), np.array(self.radii))
-        self._inputs = inputs  # the buffer reads them in place: they must live as long as it
-        self._buffer, self._trigger = function.buffer()
-        for i, arg in enumerate(inputs):
-            self._buffer.set_arg(i, arg.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
-        for i, res in enumerate((self.u, self.xi_next, self._jet, self._code)):
-            self._buffer.set_res(i, res.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
+        self._side = 0  # self._estimates[side] is the next call's input, the other its output
+        self.xi_next = self._estimates[1]
+        # the buffers read these arrays in place: they must live as long as the buffers
+        self._shared = (self._t, self._z, self._dt, self._q, controller.gains.vector(), np.array(self.radii))
+        self._buffers = [self._bind(function, side) for side in (0, 1)]
+        self._triggers = [trigger for _, trigger in self._buffers]
 
-    def __call__(self, t: float, z: Array, xi: Array, dt: float) -> float:
-        """Evaluate the sample at flight time t (s) from (z, xi) over dt (s); the domain code (a whole number)."""
+    def _bind(self, function: ca.Function, side: int) -> tuple[Any, Callable[[], None]]:
+        """A buffer of ``function`` reading the estimate from _estimates[side] and writing it to the other, and
+        its trigger."""
+        buffer, trigger = function.buffer()
+        t, z, dt, q, prm, radii = self._shared
+        inputs = (t, z, self._estimates[side], dt, q, prm, radii)
+        for i, arg in enumerate(inputs):
+            buffer.set_arg(i, arg.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
+        for i, res in enumerate((self.u, self._estimates[1 - side], self._jet, self._code)):
+            buffer.set_res(i, res.data)  # type: ignore[call-arg]  # casadi stub: size comes from the buffer
+        return buffer, trigger
+
+    def __call__(self, t: float, z: Array, xi: Array | None, dt: float) -> float:
+        """Evaluate the sample at flight time t (s) from (z, xi) over dt (s), xi None for the previous call's
+        xi_next; the domain code (a whole number)."""
         if self._schedule is not None:
             self._schedule(t)
+        side = self._side
+        if xi is not None:
+            self._estimates[side][:] = xi
         self._t[0] = t
-        self._dt[0] = dt
+        if dt != self._dt[0]:
+            self._dt[0] = dt
         self._z[:] = z
-        self._xi[:] = xi
-        self._trigger()
+        self._triggers[side]()
+        self._side = 1 - side
+        self.xi_next = self._estimates[1 - side]
         return self._code[0]  # a numpy float64
 
 

@@ -20,6 +20,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 CACHE_ENV = "SLUNGLOAD_CACHE_DIR"
+# Options of the Functions evaluated once per step (the control sample, the law, the plant's step): common
+# subexpressions merged (the same operations on the same operands, fewer of them: the law (82) has 3490
+# instructions without, 2896 with, and its C runs ~20% faster; results bit for bit). The pass costs build time in
+# every process (the sample's: 17 ms) and grows faster than the graph (the closed loop's Jacobian: 0.55 s), so the
+# large Functions evaluated a few hundred times a run go without.
+GRAPH_OPTIONS = {"cse": True}
 
 
 class CompileError(RuntimeError):

@@ -295,6 +295,7 @@ def _simulate_continuous(run: _Run, duration: float, sample_hz: float, progress:
     """One solver over the whole run (restarts would cost LSODA its step size and order), stepped by
     :func:`integrate`: progress is reported as simulated time advances, the balls are watched by a terminal event,
     a non-finite state makes the integrator fail."""
+    solver_class(method)  # importing scipy.integrate (~0.6 s) is the command's start-up, not the run's time
     start = time.perf_counter()
     field = ClosedLoopField(run)
     g = run.ctrl.gains
