@@ -23,6 +23,7 @@ the median and the 99th percentile over many calls after a warm-up; whole runs a
 
 from __future__ import annotations
 
+import itertools
 import json
 import platform
 import resource
@@ -89,12 +90,11 @@ def control_sample(m: mission_mod.Mission, calls: int) -> list[Figure]:
     ctrl = Controller.from_mission(m)
     traj = trajectory.from_mission(m.trajectory)
     period = ControlPeriod(ctrl, traj, inner_loop=inner_loop(m, ctrl.gains, ctrl.compiled))
-    samples = list(zip(loop.t_s, loop.z))
-    index = iter(range(10**9))
+    samples = itertools.cycle(list(zip(loop.t_s.tolist(), loop.z)))  # the harness's own cost kept small
 
     def one() -> None:
-        t, z = samples[next(index) % len(samples)]
-        period(float(t), z, 1 / 250.0)
+        t, z = next(samples)
+        period(t, z, 1 / 250.0)
 
     jet = traj.jet(1.7, 4)
     z, xi = loop.z[len(loop.z) // 2], loop.xi[len(loop.xi) // 2]
