@@ -23,8 +23,8 @@ Figures (PNG, in ``plots_dir``):
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
-from types import ModuleType
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
@@ -35,6 +35,8 @@ from offboard.log.schema import samples_from_columns
 from offboard.metrics import RMS_WINDOW_S, compute_metrics, rms_window_text
 
 if TYPE_CHECKING:
+    from contextlib import AbstractContextManager
+
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from matplotlib.typing import RcKeyType
@@ -43,19 +45,50 @@ if TYPE_CHECKING:
 Array = NDArray[np.float64]
 AXES = ("x (East)", "y (North)", "z (Up)")
 AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
+EQ_INPUT = "u*₊ of (7b)"  # every text of the figures is plain Unicode, none mathtext (see _plain_log_ticks)
 STYLE: dict[RcKeyType, Any] = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
                                "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 110, "savefig.dpi": 130}
 
 
-def _pyplot() -> ModuleType:
-    """matplotlib.pyplot on the Agg backend, imported on first use: the metrics need no plotting library, and its
-    import is about half a second of a command's start-up."""
+def _figure(**kwargs: Any) -> Figure:
+    """A figure for a file, without pyplot (no GUI backend, no figure manager; savefig draws it with Agg),
+    imported on first use: the metrics need no plotting library, and its import is a third of a second."""
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
+def _style() -> AbstractContextManager[None]:
+    """The review figures' rcParams (:data:`STYLE`), as a context."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    return matplotlib.rc_context(STYLE)
 
-    return plt
+
+_SUPERSCRIPTS = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def power_text(x: float) -> str:
+    """A log axis' tick value in plain text: "10⁻²", "2×10⁻³", "1", "10"."""
+    exponent = math.floor(math.log10(x) + 1e-9)
+    coeff = round(x / 10.0**exponent)
+    if exponent in (0, 1):
+        return f"{coeff * 10**exponent:g}"
+    power = "10" + str(exponent).translate(_SUPERSCRIPTS)
+    return power if coeff == 1 else f"{coeff}×{power}"
+
+
+def _plain_log_ticks(ax: Axes) -> None:
+    """Label a log y axis with :func:`power_text` (major and, over less than a decade, minor ticks, as matplotlib
+    picks them): its own labels are mathtext, whose parser's first use costs a third of a second."""
+    from matplotlib.ticker import LogFormatter
+
+    class Plain(LogFormatter):
+        def _num_to_string(self, x: float, vmin: float, vmax: float) -> str:
+            return power_text(x)
+
+    ax.yaxis.set_major_formatter(Plain())
+    ax.yaxis.set_minor_formatter(Plain())
 
 
 def metrics_of(data: FlightData) -> dict[str, Any]:
@@ -110,9 +143,9 @@ def equilibrium_of(data: FlightData) -> tuple[Array, Array] | str:
 
 def _draw_path(ax: Axes3D, data: FlightData) -> None:
     p, P, p_star = data.z[:, 0:3], data.z[:, 3:6], data.jet[:, 0, :]
-    ax.plot(*p_star.T, color="tab:green", lw=2.0, alpha=0.8, label="desired $p_*$")
-    ax.plot(*p.T, color="tab:orange", lw=1.1, label="load $p$")
-    ax.plot(*P.T, color="tab:blue", lw=1.1, label="vehicle $P$")
+    ax.plot(*p_star.T, color="tab:green", lw=2.0, alpha=0.8, label="desired p*")
+    ax.plot(*p.T, color="tab:orange", lw=1.1, label="load p")
+    ax.plot(*P.T, color="tab:blue", lw=1.1, label="vehicle P")
     for k in np.linspace(0, len(data.t) - 1, 9).astype(int):
         ax.plot(*np.stack([p[k], P[k]]).T, color="0.35", lw=0.8)
     ax.scatter(*p[0], color="tab:orange", marker="o", s=25)
@@ -152,16 +185,17 @@ def _draw_error(ax: Axes, data: FlightData, eq: tuple[Array, Array] | str, metri
     metrics drawn over its window and labelled with what it averaged."""
     error = np.linalg.norm(data.z[:, 0:3] - data.jet[:, 0, :], axis=1)
     curves = [error]
-    ax.semilogy(data.t, np.maximum(error, 1e-12), color="tab:orange", label=r"load $\|p - p_*\|$ (m)")
+    ax.semilogy(data.t, np.maximum(error, 1e-12), color="tab:orange", label="load ‖p − p*‖ (m)")
     if not isinstance(eq, str):
         curves.append(np.linalg.norm(data.z - eq[0], axis=1))
         ax.semilogy(data.t, np.maximum(curves[-1], 1e-12), color="tab:purple", lw=1.0,
-                    label=r"state $\|z - z_{*+}\|$ (SI)")
+                    label="state ‖z − z*₊‖ (SI)")
     duration, rms = metrics.get("duration_s"), metrics.get("rms_error_last_m")
     if duration is not None and rms is not None and np.isfinite(rms) and rms > 0:
         ax.hlines(rms, max(0.0, duration - RMS_WINDOW_S), duration, color="k", lw=1.4, ls=":",
                   label=f"RMS, {rms_window_text(duration)}: {rms:.3g} m")
     _clip_log_axis(ax, [flight_range(curve) for curve in curves])
+    _plain_log_ticks(ax)
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("error")
     ax.legend(loc="upper right")
@@ -172,17 +206,17 @@ def _draw_inputs(axes: Sequence[Axes], data: FlightData, eq: tuple[Array, Array]
     """u against u_{*+}: all three axes on one plot (one Axes given), or one axis per plot (three given)."""
     for i in range(3):
         ax = axes[i % len(axes)]
-        ax.plot(data.t, data.u[:, i], color=AXIS_COLORS[i], lw=1.1, label=f"$u$ {AXES[i]}")
+        ax.plot(data.t, data.u[:, i], color=AXIS_COLORS[i], lw=1.1, label=f"u {AXES[i]}")
         if not isinstance(eq, str):
             ax.plot(data.t, eq[1][:, i], color=AXIS_COLORS[i], lw=1.0, ls="--", alpha=0.9,
-                    label=None if len(axes) == 1 else r"$u_{*+}$ of (7b)")
+                    label=None if len(axes) == 1 else EQ_INPUT)
     for ax in axes:
         ax.set_ylabel("force (N)")
         if len(axes) == 1 and not isinstance(eq, str):
-            ax.plot([], [], color="0.3", ls="--", label=r"$u_{*+}$ of (7b)")
+            ax.plot([], [], color="0.3", ls="--", label=EQ_INPUT)
         ax.legend(ncol=2, loc="upper right")
     if isinstance(eq, str):
-        axes[-1].text(0.99, 0.02, f"$u_{{*+}}$ not drawn: {eq}", transform=axes[-1].transAxes, ha="right",
+        axes[-1].text(0.99, 0.02, f"{EQ_INPUT} not drawn: {eq}", transform=axes[-1].transAxes, ha="right",
                       va="bottom", fontsize=8, color="0.4")
     axes[-1].set_xlabel("time t (s)")
     axes[0].set_title("Force input (82) against the equilibrium input")
@@ -215,14 +249,14 @@ def _draw_estimate(ax: Axes, data: FlightData, index: int, name: str, truth: Arr
         if np.any(np.isfinite(truth[:, i])):
             ax.plot(data.t, truth[:, i], color=AXIS_COLORS[i], lw=1.0, ls="--")
     if np.any(np.isfinite(truth)):
-        ax.plot([], [], color="0.3", ls="--", label=f"true ${truth_name}$")
+        ax.plot([], [], color="0.3", ls="--", label=f"true {truth_name}")
     ax.set_xlabel("time t (s)")
-    ax.set_ylabel(r"m/s$^2$")
+    ax.set_ylabel("m/s²")
     ax.legend(ncol=2, loc="upper right")
-    ax.set_title(f"estimate ${name}$")
+    ax.set_title(f"estimate {name}")
 
 
-ESTIMATES = ((0, r"\hat d_T", "d"), (1, r"\hat D_T", "D"), (2, r"\hat d_\tau", "d"), (3, r"\hat D_\tau", "D"))
+ESTIMATES = ((0, "d̂_T", "d"), (1, "D̂_T", "D"), (2, "d̂_τ", "d"), (3, "D̂_τ", "D"))
 
 
 def _draw_estimates(axes: Sequence[Axes], data: FlightData) -> None:
@@ -230,14 +264,17 @@ def _draw_estimates(axes: Sequence[Axes], data: FlightData) -> None:
         _draw_estimate(ax, data, index, name, data.d_true if truth_name == "d" else data.D_true, truth_name)
 
 
+PNG_COMPRESSION = 3  # zlib's level: a third faster to encode than PIL's default 6, the file 2 % larger
+
+
 def _save(fig: Figure, path: Path, dpi: float | None = None) -> Path:
-    fig.savefig(path, dpi=dpi or "figure")
-    _pyplot().close(fig)
+    fig.savefig(path, dpi=dpi or "figure", pil_kwargs={"compress_level": PNG_COMPRESSION})
     return path
 
 
 def _single(title: str, figsize: tuple[float, float], draw: Callable[[Axes], None]) -> Figure:
-    fig, ax = _pyplot().subplots(figsize=figsize, layout="constrained")
+    fig = _figure(figsize=figsize, layout="constrained")
+    ax = fig.subplots()
     draw(ax)
     fig.suptitle(title)
     return fig
@@ -245,7 +282,8 @@ def _single(title: str, figsize: tuple[float, float], draw: Callable[[Axes], Non
 
 def _estimates_figure(data: FlightData, title: str) -> Figure:
     """2 x 2 panels on one time axis; each estimate keeps its own y scale, with its tick labels."""
-    fig, axes = _pyplot().subplots(2, 2, figsize=(10, 6.5), sharex=True, layout="constrained")
+    fig = _figure(figsize=(10, 6.5), layout="constrained")
+    axes = fig.subplots(2, 2, sharex=True)
     _draw_estimates(axes.ravel(), data)
     for ax in axes[0]:  # the shared time axis is labelled once, below
         ax.set_xlabel("")
@@ -255,7 +293,7 @@ def _estimates_figure(data: FlightData, title: str) -> Figure:
 
 def _summary_figure(data: FlightData, eq: tuple[Array, Array] | str, metrics: dict[str, Any]) -> Figure:
     """The one page, on a fixed grid (a layout engine would measure every text once more before drawing)."""
-    fig = _pyplot().figure(figsize=(18, 10.5))
+    fig = _figure(figsize=(18, 10.5))
     grid = fig.add_gridspec(3, 5, left=0.04, right=0.99, bottom=0.05, top=0.93, wspace=0.3, hspace=0.38)
     _draw_path(fig.add_subplot(grid[0:2, 0:2], projection="3d"), data)
     _draw_error(fig.add_subplot(grid[0, 2:5]), data, eq, metrics)
@@ -272,11 +310,12 @@ def build_figures(data: FlightData, eq: tuple[Array, Array] | str | None = None)
     eq = equilibrium_of(data) if eq is None else eq
     metrics = metrics_of(data)
     title = _title(data)
-    with _pyplot().rc_context(STYLE):
-        path_fig = _pyplot().figure(figsize=(7.5, 6.5), layout="constrained")
+    with _style():
+        path_fig = _figure(figsize=(7.5, 6.5), layout="constrained")
         _draw_path(path_fig.add_subplot(projection="3d"), data)
         path_fig.suptitle(title)
-        inputs_fig, axes = _pyplot().subplots(3, 1, figsize=(8, 7), sharex=True, layout="constrained")
+        inputs_fig = _figure(figsize=(8, 7), layout="constrained")
+        axes = inputs_fig.subplots(3, 1, sharex=True)
         _draw_inputs(list(axes), data, eq)
         inputs_fig.suptitle(title)
         return {"path_3d": path_fig, "inputs": inputs_fig,
@@ -303,7 +342,7 @@ def summary(data: FlightData, png: str | Path, eq: tuple[Array, Array] | str | N
     """One page: 3-D path, error, inputs, tension, and the four estimates (what `fly` puts beside its log).
     ``metrics``: the flight's (needed when data is a decimated load; default: recomputed from data)."""
     eq = equilibrium_of(data) if eq is None else eq
-    with _pyplot().rc_context(STYLE):
+    with _style():
         return _save(_summary_figure(data, eq, metrics_of(data) if metrics is None else metrics), Path(png), dpi=100)
 
 
@@ -341,31 +380,36 @@ def review_overlay(log_paths: Sequence[str | Path], plots_dir: str | Path) -> li
     names = [f.name for f in flights]
     out = Path(plots_dir)
     out.mkdir(parents=True, exist_ok=True)
-    colors = _pyplot().get_cmap("viridis")(np.linspace(0.0, 0.85, max(len(flights), 1)))
-    with _pyplot().rc_context(STYLE):
-        fig, ax = _pyplot().subplots(figsize=(8, 4.5), layout="constrained")
+    from matplotlib import colormaps
+
+    colors = colormaps["viridis"](np.linspace(0.0, 0.85, max(len(flights), 1)))
+    with _style():
+        fig = _figure(figsize=(8, 4.5), layout="constrained")
+        ax = fig.subplots()
         spans = []
         for data, color in zip(flights, colors):
             error = np.linalg.norm(data.z[:, 0:3] - data.jet[:, 0, :], axis=1)
             ax.semilogy(data.t, np.maximum(error, 1e-12), color=color, lw=1.2, label=_label(data, names))
             spans.append(flight_range(error))
         _clip_log_axis(ax, spans)
+        _plain_log_ticks(ax)
         ax.set_xlabel("time t (s)")
-        ax.set_ylabel(r"load error $\|p - p_*\|$ (m)")
+        ax.set_ylabel("load error ‖p − p*‖ (m)")
         ax.set_title("Tracking error, overlaid")
         ax.legend()
         first = _save(fig, out / "overlay_error.png")
-        fig, axes = _pyplot().subplots(1, 2, figsize=(11, 4.5), sharex=True, layout="constrained")
+        fig = _figure(figsize=(11, 4.5), layout="constrained")
+        axes = fig.subplots(1, 2, sharex=True)
         for data, color in zip(flights, colors):
-            for ax, index, truth, name in ((axes[0], 0, data.d_true, r"\hat d_T - d"),
-                                           (axes[1], 1, data.D_true, r"\hat D_T - D")):
+            for ax, index, truth, name in ((axes[0], 0, data.d_true, f"{ESTIMATES[0][1]} − d"),
+                                           (axes[1], 1, data.D_true, f"{ESTIMATES[1][1]} − D")):
                 gap = np.linalg.norm(data.xi[:, 3 * index: 3 * index + 3] - truth, axis=1)
                 if np.any(np.isfinite(gap)):
                     ax.plot(data.t, gap, color=color, lw=1.2, label=_label(data, names))
-                ax.set_title(f"${name}$ (norm)")
+                ax.set_title(f"‖{name}‖")
         for ax in axes:
             ax.set_xlabel("time t (s)")
-            ax.set_ylabel(r"estimation error (m/s$^2$)")
+            ax.set_ylabel("estimation error (m/s²)")
             ax.legend()
         fig.suptitle("Disturbance estimates against the truth, overlaid")
         second = _save(fig, out / "overlay_estimates.png")

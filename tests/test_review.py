@@ -19,7 +19,8 @@ from offboard.log.reader import recover
 from offboard.log.schema import LogSample
 from offboard.log.writer import FlightLog
 from offboard.metrics import FlightSamples, LinkSamples, compute_metrics, relative_difference
-from offboard.review import build_figures, equilibrium_of, flight_range, load, metrics_of, review, review_overlay
+from offboard.review import (build_figures, equilibrium_of, flight_range, load, metrics_of, power_text, review,
+                             review_overlay)
 from tests.flight_data import MISSION_TABLE, circle_jet, flight
 
 FIGURES = ("path_3d.png", "error.png", "inputs.png", "tension.png", "estimates.png", "summary.png")
@@ -185,7 +186,43 @@ def test_a_decimated_load_is_the_whole_one_on_a_grid(fly_log: tuple[Path, list[L
     copy = tmp_path / path.name
     copy.write_bytes(path.read_bytes())
     figure = cli.summary_figure(copy, at_flight)
-    assert figure == copy.with_suffix(".png") and imread(figure)[..., :3].std() > 0.05
+    assert figure == copy.with_suffix(".png")
+    image = imread(figure)
+    assert image.shape[:2] == (1050, 1800) and image[..., :3].std() > 0.05  # 18 x 10.5 in at 100 dpi
+
+
+def test_the_figures_texts_are_plain(fly_log: tuple[Path, list[LogSample], dict], tmp_path: Path,
+                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """No text of the figures goes through mathtext (its parser's first use is a third of a second of the summary
+    that `fly` draws): the log axis' tick labels and the symbols are plain Unicode."""
+    import matplotlib.mathtext
+
+    def refuse(self: object, s: str, *args: object, **kwargs: object) -> None:
+        raise AssertionError(f"mathtext parse of {s!r}")
+
+    monkeypatch.setattr(matplotlib.mathtext.MathTextParser, "parse", refuse)
+    path, _, at_flight = fly_log
+    copy = tmp_path / path.name
+    copy.write_bytes(path.read_bytes())
+    assert cli.summary_figure(copy, at_flight) == copy.with_suffix(".png")
+    review(path, plots_dir=tmp_path / "plots")
+    review_overlay([path, path], tmp_path / "overlay")
+    assert all((tmp_path / "plots" / name).stat().st_size > 10_000 for name in FIGURES)
+
+
+def test_log_axis_tick_labels() -> None:
+    assert [power_text(x) for x in (1e-3, 2e-3, 0.1, 0.5, 1.0, 3.0, 10.0, 50.0, 100.0, 3e4)] == [
+        "10⁻³", "2×10⁻³", "10⁻¹", "5×10⁻¹", "1", "3", "10", "50", "10²", "3×10⁴"]
+
+
+def test_summary_labels_name_the_symbols(fly_figures: dict) -> None:
+    """The summary's panels say what they draw, in the paper's symbols (plain text)."""
+    axes = fly_figures["summary"].axes
+    assert [ax.get_title() for ax in axes[3:]] == ["Cable tension", "estimate d̂_T", "estimate D̂_T", "estimate d̂_τ",
+                                                   "estimate D̂_τ"]
+    assert legend_texts(axes[1])[:2] == ["load ‖p − p*‖ (m)", "state ‖z − z*₊‖ (SI)"]
+    assert "u*₊ of (7b)" in legend_texts(axes[2])
+    assert [t.get_text() for t in axes[1].get_yticklabels() if t.get_text()]  # the log axis is labelled
 
 
 def test_equilibrium_from_the_logged_jet_matches_the_mission_trajectory(

@@ -11,7 +11,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import orjson
@@ -81,12 +81,13 @@ def _chunk_records(body: memoryview) -> bytes:
     return records
 
 
-def scan(path: str | Path) -> Iterator[tuple[int, Any]]:
+def scan(path: str | Path, keep: Callable[[int, int], bool] | None = None) -> Iterator[tuple[int, Any]]:
     """Every schema, channel, message and metadata record of a log, front to back (over the indexes), chunk by chunk
     (each chunk's CRC checked), as (opcode, record); messages as (channel id, sequence, log time, publish time,
-    data) tuples, the rest as ``mcap.records``. Raises :class:`_Cut` at the first record that is cut off or
-    damaged (what a crash leaves: every complete chunk before it was yielded); returns at the footer followed by
-    the closing magic."""
+    data) tuples, the rest as ``mcap.records``; with ``keep``, only the messages it takes by (channel id, log
+    time) (the others are skipped at their header, neither copied nor yielded). Raises :class:`_Cut` at the
+    first record that is cut off or damaged (what a crash leaves: every complete chunk before it was yielded);
+    returns at the footer followed by the closing magic."""
     with open(path, "rb") as stream:  # one record in memory at a time
         size = os.fstat(stream.fileno()).st_size
         if stream.read(8) != MAGIC:
@@ -104,7 +105,7 @@ def scan(path: str | Path) -> Iterator[tuple[int, Any]]:
                 continue
             body = stream.read(length)
             if opcode == Opcode.CHUNK:
-                yield from _inner(_chunk_records(memoryview(body)))
+                yield from _inner(_chunk_records(memoryview(body)), keep)
             elif opcode == Opcode.METADATA:
                 yield opcode, _parse(Metadata, body)
             elif opcode == Opcode.FOOTER:
@@ -112,10 +113,10 @@ def scan(path: str | Path) -> Iterator[tuple[int, Any]]:
                     raise _Cut(f"the file ends at byte {size}, inside its closing magic")
                 return
             else:
-                yield from _inner(head + body)
+                yield from _inner(head + body, keep)
 
 
-def _inner(records: bytes) -> Iterator[tuple[int, Any]]:
+def _inner(records: bytes, keep: Callable[[int, int], bool] | None) -> Iterator[tuple[int, Any]]:
     at, end = 0, len(records)
     while at < end:
         opcode, length = _RECORD_HEAD.unpack_from(records, at)
@@ -124,7 +125,9 @@ def _inner(records: bytes) -> Iterator[tuple[int, Any]]:
         if at > end:
             raise _Cut("a record runs past its chunk")
         if opcode == Opcode.MESSAGE:
-            yield opcode, (*_MESSAGE_HEAD.unpack_from(records, start), records[start + _MESSAGE_HEAD.size:at])
+            head = _MESSAGE_HEAD.unpack_from(records, start)
+            if keep is None or keep(head[0], head[2]):
+                yield opcode, (*head, records[start + _MESSAGE_HEAD.size:at])
         elif opcode == Opcode.SCHEMA:
             yield opcode, _parse(Schema, records[start:at])
         elif opcode == Opcode.CHANNEL:
@@ -244,35 +247,47 @@ class _Read:
     complete: bool
 
 
+class _Grid:
+    """Which messages a read keeps, by (channel id, log time): those of the topics read (``channels``), and with a
+    ``step_ns`` only the records (their messages share a log time) on a grid of that step of flight time, and
+    every /log event."""
+
+    def __init__(self, channels: dict[int, str]) -> None:
+        self.channels, self.step_ns = channels, 0
+        self._next_ns, self._record_ns, self._keep = -1, -1, True
+
+    def __call__(self, channel_id: int, log_ns: int) -> bool:
+        name = self.channels.get(channel_id)
+        if name is None:
+            return False
+        if self.step_ns and log_ns != self._record_ns and name != "/log":  # a new record: on the grid?
+            self._record_ns = log_ns
+            self._keep = self._next_ns < 0 or log_ns >= self._next_ns
+            if self._keep:
+                self._next_ns = log_ns + self.step_ns
+        return self._keep or name == "/log"
+
+
 def _read(path: Path, points: int | None) -> _Read:
     """The decoded messages of the topics FlightData needs, streaming (only those are decoded). With ``points``
     and the mission's sim.duration_s in the metadata (written first), only the records on a grid of that many
     steps of flight time are kept (the figures' decimation; every /log event is kept)."""
     channels: dict[int, str] = {}
+    grid = _Grid(channels)
     topic: dict[str, list[dict[str, Any]]] = {name: [] for name in TOPICS}
     metas: list[Metadata] = []
-    step_ns, next_ns, record_ns, keep = 0, -1, -1, True
     complete = False
     try:
-        for opcode, record in scan(path):
+        for opcode, record in scan(path, grid):
             if opcode == Opcode.MESSAGE:
-                name = channels.get(record[0])
-                if name is None:
-                    continue
-                if step_ns and record[2] != record_ns and name != "/log":  # a new record: on the grid?
-                    record_ns = record[2]
-                    keep = next_ns < 0 or record_ns >= next_ns
-                    if keep:
-                        next_ns = record_ns + step_ns
-                if keep or name == "/log":
-                    topic[name].append(orjson.loads(record[4]))
+                topic[channels[record[0]]].append(orjson.loads(record[4]))
             elif opcode == Opcode.CHANNEL:
                 if record.topic in topic:
                     channels[record.id] = record.topic
             elif opcode == Opcode.METADATA:
                 metas.append(record)
                 if points and record.name == "mission":
-                    step_ns = _grid_step_ns(record, points)
+                    grid.step_ns = _grid_step_ns(record, points)
         complete = True
     except (_Cut, McapError, ValueError, EOFError, OSError, KeyError, struct.error, zstandard.ZstdError):
         pass
@@ -319,18 +334,17 @@ def load(log_path: str | Path, *, points: int | None = None) -> FlightData:
     empty = {"true_n": None, "predicted_n": None, "slack": None}
     mission = next((json.loads(m.metadata["json"]) for m in found.metadata if m.name == "mission"), None)
     name = str(mission.get("name", path.stem)) if isinstance(mission, dict) else path.stem
-    num = lambda v: math.nan if v is None else v  # noqa: E731
-    return FlightData(
+    return FlightData(  # np.array(..., dtype=float) reads JSON's null (None) as NaN
         path=path, columns=columns, t=np.array(t, dtype=float),
-        z=np.array([[num(x) for x in row["p"] + row["P"] + row["v"] + row["V"]] for row in states], dtype=float),
-        jet=np.array([[[num(x) for x in r] for r in desired[tk]["jet"]] for tk in t], dtype=float),
+        z=np.array([row["p"] + row["P"] + row["v"] + row["V"] for row in states], dtype=float),
+        jet=np.array([desired[tk]["jet"] for tk in t], dtype=float),
         u=np.array([_vec_or_nan(control.get(tk, {}).get("u_enu_n")) for tk in t], dtype=float),
-        xi=np.array([[num(x) for k in ("d_T", "D_T", "d_tau", "D_tau") for x in estimates[tk][k]] for tk in t],
+        xi=np.array([[x for k in ("d_T", "D_T", "d_tau", "D_tau") for x in estimates[tk][k]] for tk in t],
                     dtype=float),
         d_true=np.array([_vec_or_nan(estimates[tk]["d_true"]) for tk in t], dtype=float),
         D_true=np.array([_vec_or_nan(estimates[tk]["D_true"]) for tk in t], dtype=float),
-        tension_true=np.array([num(tension.get(tk, empty)["true_n"]) for tk in t], dtype=float),
-        tension_predicted=np.array([num(tension.get(tk, empty)["predicted_n"]) for tk in t], dtype=float),
+        tension_true=np.array([tension.get(tk, empty)["true_n"] for tk in t], dtype=float),
+        tension_predicted=np.array([tension.get(tk, empty)["predicted_n"] for tk in t], dtype=float),
         slack=np.array([bool(tension.get(tk, empty)["slack"]) for tk in t]),
         mission=mission if isinstance(mission, dict) else None, name=name,
         complete=found.complete and not half and not any(m.name == RECOVERED for m in found.metadata),
