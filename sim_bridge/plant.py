@@ -318,11 +318,12 @@ def _project_symbolic(y: ca.SX, M: ca.SX, m: ca.SX, l: ca.SX) -> ca.SX:
 
 @functools.lru_cache(maxsize=1)
 def compiled_taut_step() -> tuple[ca.Function, bool]:
-    """:func:`taut_step_function` compiled to C (cached by its source's hash, see :mod:`offboard.kernel.compiled`),
-    or interpreted without a C compiler; the flag says which. One per process: the plant's constants are inputs."""
-    from offboard.kernel.compiled import compile_function  # CasADi: see taut_step_function
+    """:func:`taut_step_function` (its graph stored) compiled to C (cached by its source's hash, see
+    :mod:`offboard.kernel.compiled`), or interpreted without a C compiler; the flag says which. One per process: the
+    plant's constants are inputs."""
+    from offboard.kernel.compiled import compile_function, stored  # CasADi: see taut_step_function
 
-    return compile_function(taut_step_function())
+    return compile_function(stored(taut_step_function)())
 
 
 def _buffered_taut_step(params: PlantParams) -> tuple[BufferedFunction, memoryview]:

@@ -231,7 +231,7 @@ def test_without_a_compiler_the_interpreted_law_is_used(monkeypatch: pytest.Monk
     monkeypatch.setenv("SLUNGLOAD_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("CC", "no-such-c-compiler")
     ctrl = Controller(gains("paper"))
-    assert not ctrl.compiled and not list(tmp_path.iterdir())
+    assert not ctrl.compiled and not list(tmp_path.glob("*.so"))
     z = np.array([7.0, 7, 7, 7, 7, 8.1, 0, 0, 0, 0, 0, 0])
     jet = rng.normal(size=(5, 3))
     u, xi_dot = ctrl.evaluate(z, np.zeros(12), jet)

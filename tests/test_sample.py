@@ -194,7 +194,7 @@ def test_without_a_compiler_the_interpreted_sample_is_used(monkeypatch: pytest.M
     ctrl = Controller(GAINS)
     traj = random_trajectory("lemniscate", rng)
     control = ControlPeriod(ctrl, traj)
-    assert not ctrl.compiled and not sample.Sample(ctrl, traj).compiled and not list(tmp_path.iterdir())
+    assert not ctrl.compiled and not sample.Sample(ctrl, traj).compiled and not list(tmp_path.glob("*.so"))
     z = random_state(rng)
     period = control(3.0, z, 0.004)
     u, xi_next = ctrl.step(z, np.zeros(12), traj.jet(3.0, 4), 0.004)

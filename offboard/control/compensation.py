@@ -148,6 +148,7 @@ def _symbols() -> tuple[ca.SX, ...]:
 
 
 @lru_cache(maxsize=1)
+@compiled.stored
 def rate_function() -> ca.Function:
     """(z[12], xi[12], jet[24], prm, f[3], w[3], W[3]) -> (u_dot[3], cross[3]): the derivative of u_cl (82) along
     the closed loop with the delivered force f and the winds (w, W) (z_dot of (4) with the controller's belief,
@@ -169,6 +170,7 @@ def rate_function() -> ca.Function:
 
 
 @lru_cache(maxsize=1)
+@compiled.stored
 def lead_function() -> ca.Function:
     """(z, xi, jet[24], prm, w, W) -> (b_ddot[3], b_dddot[3], s_ddot, s_dddot): the second and third rates of
     u's direction b_u = u/||u|| and size s_u = ||u|| along the closed loop with f = u (Lie derivatives of the
@@ -468,6 +470,7 @@ RATES_OUTPUTS = ("u", "u_dot", "s_dot", "omega_d", "tau_c", "e", "eps", "eta")
 
 
 @lru_cache(maxsize=2)
+@compiled.stored
 def rates_function(cross: bool = False) -> ca.Function:
     """(z, xi, jet[24], prm, w, W, R[9], omega, tau, s, k) -> (u, u_dot, s_dot, omega_d, tau_c, e, eps, eta):
     the rates output's law (:func:`rates_graph`), for the sampled loop."""

@@ -25,7 +25,7 @@ import casadi as ca
 
 from offboard.control.double_integrator import u_di, v_di, w_di
 from offboard.control.projection import dlog_vbar, log_vbar, project
-from offboard.kernel.compiled import GRAPH_OPTIONS
+from offboard.kernel.compiled import GRAPH_OPTIONS, stored
 
 PARAM_NAMES: tuple[str, ...] = (
     "d_bound", "d_hat_bound", "D_bound", "D_hat_bound", "inv_V_bar_1", "inv_V_bar_2",
@@ -235,6 +235,7 @@ def input_map(n: ca.SX, omega: ca.SX, T: ca.SX, tau: ca.SX, prm: ca.SX) -> ca.SX
 
 
 @lru_cache(maxsize=4)
+@stored
 def law_function(printed_73c: bool = False) -> ca.Function:
     """u_cl(t, z, xi) of (82) and xi_dot (Fig. 6) as one CasADi Function of (z[12], xi[12], jet[15],
     prm[len(PARAM_NAMES)]) -> (u[3], xi_dot[12])."""
@@ -252,6 +253,7 @@ def law_function(printed_73c: bool = False) -> ca.Function:
 
 
 @lru_cache(maxsize=1)
+@stored
 def lyapunov_function() -> ca.Function:
     """V_6 of (80) at x6 = f_{6,t}(z, xi) of (81) for the true disturbances (d, D): (z[12], xi[12], jet[15],
     d[3], D[3], prm) -> V6. Computable where the truth is known (a simulation, the SITL with constant winds)."""

@@ -72,6 +72,7 @@ def euler_clip(xi: ca.SX, xi_dot: ca.SX, dt: ca.SX, radii: ca.SX) -> ca.SX:
 
 
 @lru_cache(maxsize=None)
+@compiled.stored
 def sample_function(kind: str) -> ca.Function:
     """The whole control sample for trajectories of ``kind`` (see the module's docstring)."""
     t, dt = ca.SX.sym("t"), ca.SX.sym("dt")

@@ -4,16 +4,24 @@ Generic (the control law of :mod:`offboard.control` and the bridge's plant step 
 keyed by a hash of the generated source, so a changed function builds a new library and an unchanged one is
 reused across processes. Without a compiler (or when the build fails) the interpreted
 Function is used instead; :func:`compile_function` says which one it returned.
+
+The symbolic graphs themselves take tens of milliseconds each to build (the law (82): 35 ms, the lead of the
+quadrotor's inner loop: 0.14 s) and a few to load: :func:`stored` keeps a builder's Function in the same directory,
+in CasADi's serialization, under a hash of the project's sources (any edit builds afresh).
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import ParamSpec
 
 import casadi as ca
 import numpy as np
@@ -46,13 +54,76 @@ def compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "gcc"))
 
 
-def build_library(function: ca.Function, directory: Path | None = None) -> Path:
+Params = ParamSpec("Params")
+PACKAGES = ("offboard", "sim_bridge")  # whose sources every Function built here depends on
+
+
+@functools.lru_cache(maxsize=1)
+def source_key() -> str:
+    """A hash of the project's Python sources (every module of :data:`PACKAGES`) and CasADi's version."""
+    digest = hashlib.sha256(ca.CasadiMeta.version().encode())
+    for package in PACKAGES:
+        root = Path(__file__).resolve().parents[2] / package
+        for path in sorted(root.rglob("*.py")):
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def stored(build: Callable[Params, ca.Function]) -> Callable[Params, ca.Function]:
+    """``build`` (a function of hashable arguments that returns a CasADi Function), its result kept in the cache
+    directory by its name, its arguments and :func:`source_key`: loaded from there when it is, else built and saved
+    (atomically: concurrent builders never see half a file; a file that does not load is built again)."""
+
+    @functools.wraps(build)
+    def load_or_build(*args: Params.args, **kwargs: Params.kwargs) -> ca.Function:
+        call = repr((build.__module__, build.__qualname__, args, sorted(kwargs.items())))
+        tag = hashlib.sha256(f"{source_key()} {call}".encode()).hexdigest()[:16]
+        path = cache_dir() / f"{build.__name__}_{tag}.casadi"
+        function = _load(path) or _build_and_save(build(*args, **kwargs), path)
+        _STORED_TAGS[id(function)] = (function, tag)
+        return function
+
+    return load_or_build
+
+
+_STORED_TAGS: dict[int, tuple[ca.Function, str]] = {}  # a stored Function's tag by its identity (kept alive here)
+
+
+def _load(path: Path) -> ca.Function | None:
+    """The Function saved at path, or None (none there, or damaged: a disk that filled up)."""
+    if not path.exists():
+        return None
+    try:
+        return ca.Function.load(str(path))
+    except RuntimeError:
+        return None
+
+
+def _build_and_save(function: ca.Function, path: Path) -> ca.Function:
+    """function, saved at path where the cache can be written."""
+    staged = path.with_name(f".{path.name}.{os.getpid()}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        function.save(str(staged))
+        os.replace(staged, path)
+    except (OSError, RuntimeError):  # a cache that cannot be written: built in every process
+        with contextlib.suppress(OSError):
+            staged.unlink(missing_ok=True)
+    return function
+
+
+def build_library(function: ca.Function, directory: Path | None = None, tag: str | None = None) -> Path:
     """Generate C for ``function``, compile it with -O2 -shared -fPIC and return the library's path
-    (reused when a library of the same source is already cached). Raises CompileError."""
+    (reused when a library of the same source is already cached), named by a hash of the C. With a stored
+    Function's ``tag`` (see :func:`stored`), a link of that name finds the library without generating the C.
+    Raises CompileError."""
     cc = compiler()
     if cc is None:
         raise CompileError("no C compiler on the PATH")
     directory = directory or cache_dir()
+    alias = None if tag is None else directory / f"{function.name()}_{tag}.so"
+    if alias is not None and alias.exists():
+        return alias
     with tempfile.TemporaryDirectory() as tmp:
         source = Path(tmp) / f"{function.name()}.c"
         generator = ca.CodeGenerator(source.name, {"with_header": False})
@@ -61,7 +132,7 @@ def build_library(function: ca.Function, directory: Path | None = None) -> Path:
         digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
         library = directory / f"{function.name()}_{digest}.so"
         if library.exists():
-            return library
+            return _linked(library, alias)
         directory.mkdir(parents=True, exist_ok=True)
         partial = Path(tmp) / library.name
         result = subprocess.run([cc, "-O2", "-shared", "-fPIC", str(source), "-o", str(partial), "-lm"],
@@ -71,6 +142,20 @@ def build_library(function: ca.Function, directory: Path | None = None) -> Path:
         staged = directory / f".{library.name}.{os.getpid()}"
         shutil.copyfile(partial, staged)
         os.replace(staged, library)                 # atomic: concurrent builders never see half a file
+    return _linked(library, alias)
+
+
+def _linked(library: Path, alias: Path | None) -> Path:
+    """library, with alias made a symbolic link to it (atomically; where links cannot be made, none is)."""
+    if alias is not None:
+        staged = alias.with_name(f".{alias.name}.{os.getpid()}")
+        try:
+            staged.unlink(missing_ok=True)
+            os.symlink(library.name, staged)
+            os.replace(staged, alias)
+        except OSError:
+            with contextlib.suppress(OSError):
+                staged.unlink(missing_ok=True)
     return library
 
 
@@ -85,8 +170,9 @@ def compile_function(function: ca.Function, directory: Path | None = None) -> tu
     key = (id(function), str(directory or cache_dir()))
     if key in _LOADED:
         return _LOADED[key][1], True
+    stored_as = _STORED_TAGS.get(id(function))
     try:
-        library = build_library(function, directory)
+        library = build_library(function, directory, None if stored_as is None else stored_as[1])
     except (CompileError, OSError):
         return function, False
     loaded = ca.external(function.name(), str(library))
