@@ -69,6 +69,9 @@ def source_key() -> str:
     return digest.hexdigest()[:16]
 
 
+_STORED_TAGS: dict[int, tuple[ca.Function, str]] = {}  # a stored Function's tag by its identity (kept alive here)
+
+
 def stored(build: Callable[Params, ca.Function]) -> Callable[Params, ca.Function]:
     """``build`` (a function of hashable arguments that returns a CasADi Function), its result kept in the cache
     directory by its name, its arguments and :func:`source_key`: loaded from there when it is, else built and saved
@@ -79,14 +82,13 @@ def stored(build: Callable[Params, ca.Function]) -> Callable[Params, ca.Function
         call = repr((build.__module__, build.__qualname__, args, sorted(kwargs.items())))
         tag = hashlib.sha256(f"{source_key()} {call}".encode()).hexdigest()[:16]
         path = cache_dir() / f"{build.__name__}_{tag}.casadi"
-        function = _load(path) or _build_and_save(build(*args, **kwargs), path)
+        function = _load(path)
+        if function is None:
+            function = _build_and_save(build(*args, **kwargs), path)
         _STORED_TAGS[id(function)] = (function, tag)
         return function
 
     return load_or_build
-
-
-_STORED_TAGS: dict[int, tuple[ca.Function, str]] = {}  # a stored Function's tag by its identity (kept alive here)
 
 
 def _load(path: Path) -> ca.Function | None:
