@@ -29,10 +29,7 @@ def cache(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     return tmp_path
 
 
-def outputs(function: ca.Function, rng: np.random.Generator) -> list[np.ndarray]:
-    rng_state = rng.bit_generator.state
-    x, c = rng.normal(size=3), rng.normal(size=2)
-    rng.bit_generator.state = rng_state
+def outputs(function: ca.Function, x: np.ndarray, c: np.ndarray) -> list[np.ndarray]:
     return [np.asarray(o).ravel() for o in function(x, c)]
 
 
@@ -43,9 +40,9 @@ def test_a_stored_graph_loads_back_as_the_one_built(cache: Path, rng: np.random.
     assert BUILDS == [(3,)] and len(list(cache.glob("_polynomial_*.casadi"))) == 1
     assert loaded.n_instructions() == built.n_instructions()
     for _ in range(20):
-        for a, b in zip(outputs(built, rng), outputs(loaded, rng)):
+        x, c = rng.normal(size=3), rng.normal(size=2)
+        for a, b in zip(outputs(built, x, c), outputs(loaded, x, c)):
             np.testing.assert_array_equal(a, b)
-        rng.normal(size=5)
     poly(4)  # other arguments: another graph, another file
     assert BUILDS == [(3,), (4,)] and len(list(cache.glob("_polynomial_*.casadi"))) == 2
 
@@ -92,5 +89,6 @@ def test_a_stored_functions_library_is_found_again_without_its_c(cache: Path, mo
 
     monkeypatch.setattr(compiled.ca, "CodeGenerator", no_codegen)
     assert compiled.build_library(function, cache, compiled._STORED_TAGS[id(function)][1]) == alias
-    for a, b in zip(outputs(fast, rng), outputs(function, rng)):
+    x, c = rng.normal(size=3), rng.normal(size=2)
+    for a, b in zip(outputs(fast, x, c), outputs(function, x, c)):
         np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-14)

@@ -150,9 +150,8 @@ def test_the_carried_estimate_equals_the_estimate_passed_in(rng: np.random.Gener
     xi = random_estimates(rng)
     for k in range(200):
         t, dt, z = 0.01 * k, rng.choice([0.004, 0.02]), random_state(rng)
-        if rng.random() < 0.1:
-            z, fresh = broken(rng, z, random_estimates(rng))
-            xi = fresh
+        if rng.random() < 0.1:  # a fresh estimate passed in, the state perhaps out of the domain
+            z, xi = broken(rng, z, random_estimates(rng))
             given = xi
         else:
             given = None if k and rng.random() < 0.8 else xi
