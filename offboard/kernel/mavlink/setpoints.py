@@ -90,10 +90,15 @@ class LevelFrame:
                                      (0.0 + r[6] * north + r[7] * east + r[8] * down) / lz)
 
 
+def level_frame(yaw_deg: float, max_thrust_n: Sequence[float]) -> LevelFrame:
+    """The :class:`LevelFrame` of ENU heading yaw_deg and the vehicle's thrust limits (N per body FRD axis), made
+    once per pair."""
+    return _level_frame(float(yaw_deg), tuple(map(float, max_thrust_n)))
+
+
 @functools.lru_cache(maxsize=16)
-def level_frame(yaw_deg: float, max_thrust_n: tuple[float, ...]) -> LevelFrame:
-    """The :class:`LevelFrame` of ENU heading yaw_deg and the vehicle's thrust limits (N per body FRD axis)."""
-    q = _level(float(yaw_deg))
+def _level_frame(yaw_deg: float, max_thrust_n: tuple[float, ...]) -> LevelFrame:
+    q = _level(yaw_deg)
     w, x, y, z = q.tolist()
     lx, ly, lz = max_thrust_n
     return LevelFrame((w, x, y, z), tuple(frames.quaternion_to_matrix(q).T.ravel().tolist()),
@@ -105,7 +110,7 @@ def force_to_thrust_body(force_enu_n: Array, yaw_deg: float, max_thrust_n: Seque
 
     Not clipped: a component beyond -1..1 means the force exceeds the vehicle's configured thrust.
     """
-    frame = level_frame(float(yaw_deg), tuple(map(float, max_thrust_n)))
+    frame = level_frame(yaw_deg, max_thrust_n)
     return np.array(frame.q_wxyz), np.array(frame.normalised(np.asarray(force_enu_n, dtype=float))[1])
 
 
@@ -221,7 +226,7 @@ def thrust_body_fields(force_enu_n: Array, yaw_deg: float, max_thrust_n: Sequenc
     """SET_ATTITUDE_TARGET (mask 39) as the values of its payload (wire order: no message object, the app's
     setpoint of every step); with the force in NED, the thrust_body it carries (clipped to -1..1) and the one
     before the clip (a component beyond -1..1: the force exceeds the vehicle's thrust)."""
-    frame = level_frame(float(yaw_deg), tuple(map(float, max_thrust_n)))
+    frame = level_frame(yaw_deg, max_thrust_n)
     fields, force_ned, clipped, unclipped = _thrust_body(frame, np.asarray(force_enu_n, dtype=float), time_boot_ms,
                                                          target_system, target_component)
     return fields, np.array(force_ned), np.array(clipped), np.array(unclipped)
@@ -323,7 +328,7 @@ class ThrustBodyOutput:
     @functools.cached_property
     def frame(self) -> LevelFrame:
         """The level frame every setpoint of this output is computed in."""
-        return level_frame(float(self.yaw_deg), tuple(map(float, self.max_thrust_n)))
+        return level_frame(self.yaw_deg, self.max_thrust_n)
 
     def setpoint(self, demand: Array | Demand, time_boot_ms: int,
                  target: tuple[int, int]) -> tuple[mavlink.MAVLink_message, Sent]:
