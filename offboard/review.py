@@ -46,6 +46,8 @@ Array = NDArray[np.float64]
 AXES = ("x (East)", "y (North)", "z (Up)")
 AXIS_COLORS = ("tab:blue", "tab:orange", "tab:green")
 EQ_INPUT = "u*₊ of (7b)"  # every text of the figures is plain Unicode, none mathtext (see _plain_log_ticks)
+TITLE_Y = 1.0  # a 2-D panel's title where matplotlib would place it (nothing sits above these axes), given, so that
+#               each draw does not measure the axes to place it; the 3-D panel keeps the automatic placement
 STYLE: dict[RcKeyType, Any] = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
                                "axes.grid": True, "grid.alpha": 0.3, "figure.dpi": 110, "savefig.dpi": 130}
 
@@ -56,6 +58,14 @@ def _figure(**kwargs: Any) -> Figure:
     from matplotlib.figure import Figure
 
     return Figure(**kwargs)
+
+
+def load_plotting() -> None:
+    """Import what the figures draw with (about half a second), ahead of the first figure: `fly --sitl` does it
+    while the bridge starts, so that the summary figure after the flight does not wait for it."""
+    import matplotlib.backends.backend_agg  # noqa: F401  # savefig's canvas
+    import matplotlib.figure  # noqa: F401
+    import mpl_toolkits.mplot3d  # noqa: F401  # the "3d" projection
 
 
 def _style() -> AbstractContextManager[None]:
@@ -199,7 +209,7 @@ def _draw_error(ax: Axes, data: FlightData, eq: tuple[Array, Array] | str, metri
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("error")
     ax.legend(loc="upper right")
-    ax.set_title("Tracking error")
+    ax.set_title("Tracking error", y=TITLE_Y)
 
 
 def _draw_inputs(axes: Sequence[Axes], data: FlightData, eq: tuple[Array, Array] | str) -> None:
@@ -219,7 +229,7 @@ def _draw_inputs(axes: Sequence[Axes], data: FlightData, eq: tuple[Array, Array]
         axes[-1].text(0.99, 0.02, f"{EQ_INPUT} not drawn: {eq}", transform=axes[-1].transAxes, ha="right",
                       va="bottom", fontsize=8, color="0.4")
     axes[-1].set_xlabel("time t (s)")
-    axes[0].set_title("Force input (82) against the equilibrium input")
+    axes[0].set_title("Force input (82) against the equilibrium input", y=TITLE_Y)
 
 
 def _shade_slack(ax: Axes, data: FlightData) -> None:
@@ -240,7 +250,7 @@ def _draw_tension(ax: Axes, data: FlightData) -> None:
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("tension T (N)")
     ax.legend(loc="upper right")
-    ax.set_title("Cable tension")
+    ax.set_title("Cable tension", y=TITLE_Y)
 
 
 def _draw_estimate(ax: Axes, data: FlightData, index: int, name: str, truth: Array, truth_name: str) -> None:
@@ -253,7 +263,7 @@ def _draw_estimate(ax: Axes, data: FlightData, index: int, name: str, truth: Arr
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("m/s²")
     ax.legend(ncol=2, loc="upper right")
-    ax.set_title(f"estimate {name}")
+    ax.set_title(f"estimate {name}", y=TITLE_Y)
 
 
 ESTIMATES = ((0, "d̂_T", "d"), (1, "D̂_T", "D"), (2, "d̂_τ", "d"), (3, "D̂_τ", "D"))
@@ -395,7 +405,7 @@ def review_overlay(log_paths: Sequence[str | Path], plots_dir: str | Path) -> li
         _plain_log_ticks(ax)
         ax.set_xlabel("time t (s)")
         ax.set_ylabel("load error ‖p − p*‖ (m)")
-        ax.set_title("Tracking error, overlaid")
+        ax.set_title("Tracking error, overlaid", y=TITLE_Y)
         ax.legend()
         first = _save(fig, out / "overlay_error.png")
         fig = _figure(figsize=(11, 4.5), layout="constrained")
@@ -406,7 +416,7 @@ def review_overlay(log_paths: Sequence[str | Path], plots_dir: str | Path) -> li
                 gap = np.linalg.norm(data.xi[:, 3 * index: 3 * index + 3] - truth, axis=1)
                 if np.any(np.isfinite(gap)):
                     ax.plot(data.t, gap, color=color, lw=1.2, label=_label(data, names))
-                ax.set_title(f"‖{name}‖")
+                ax.set_title(f"‖{name}‖", y=TITLE_Y)
         for ax in axes:
             ax.set_xlabel("time t (s)")
             ax.set_ylabel("estimation error (m/s²)")

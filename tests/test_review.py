@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import struct
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -12,10 +13,12 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 from mcap.reader import make_reader
-from mcap.writer import Writer
+from mcap.opcode import Opcode
+from mcap.writer import IndexType, Writer
 
 from offboard import cli, console
-from offboard.log.reader import recover
+from offboard.log import reader
+from offboard.log.reader import FlightData, recover
 from offboard.log.schema import LogSample
 from offboard.log.writer import FlightLog
 from offboard.metrics import FlightSamples, LinkSamples, compute_metrics, relative_difference
@@ -189,6 +192,88 @@ def test_a_decimated_load_is_the_whole_one_on_a_grid(fly_log: tuple[Path, list[L
     assert figure == copy.with_suffix(".png")
     image = imread(figure)
     assert image.shape[:2] == (1050, 1800) and image[..., :3].std() > 0.05  # 18 x 10.5 in at 100 dpi
+
+
+def top_level_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(opcode, start, end) of each record outside the chunks of an MCAP file."""
+    at, found = 8, []
+    while at + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, at)
+        found.append((opcode, at, at + 9 + length))
+        at += 9 + length
+    return found
+
+
+def walked(path: Path, points: int | None, monkeypatch: pytest.MonkeyPatch) -> FlightData:
+    """load() with every chunk walked record by record (its message indexes not used)."""
+    with monkeypatch.context() as patch:
+        patch.setattr(reader, "_chunk", lambda records, index, keep, known: reader._inner(records, keep, known))
+        return load(path, points=points)
+
+
+def assert_same_load(a: FlightData, b: FlightData) -> None:
+    for name in ("t", "z", "jet", "u", "xi", "d_true", "D_true", "tension_true", "tension_predicted", "slack"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert (a.failsafe, a.complete, a.mission, a.columns.t) == (b.failsafe, b.complete, b.mission, b.columns.t)
+
+
+@pytest.mark.parametrize("points", [None, 200])
+def test_a_read_through_the_message_indexes_is_the_walk(fly_log: tuple[Path, list[LogSample], dict],
+                                                          tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                          points: int | None) -> None:
+    """load() reads a chunk through its message indexes (all but the first chunk, whose channels it learns): the
+    same records as walking every chunk, on the flight's log and on a copy by mcap's Writer without message
+    indexes; an index entry that points at the wrong place sends its chunk back to the walk."""
+    path = fly_log[0]
+    calls = []
+    chunk = reader._chunk
+    monkeypatch.setattr(reader, "_chunk", lambda *args: calls.append(args[1]) or chunk(*args))
+    assert_same_load(load(path, points=points), walked(path, points, monkeypatch))
+    assert len(calls) > 10 and all(calls)  # every chunk came with its message indexes
+    copy = tmp_path / "no_message_index.mcap"
+    with open(path, "rb") as stream, open(copy, "wb") as out:
+        summary = make_reader(stream).get_summary()
+        assert summary is not None
+        writer = Writer(out, chunk_size=4096, index_types=IndexType.CHUNK | IndexType.METADATA)
+        writer.start()
+        schemas = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channels = {cid: writer.register_channel(c.topic, c.message_encoding, schemas[c.schema_id])
+                    for cid, c in summary.channels.items()}
+        stream.seek(0)
+        for _, meta in zip(range(1), make_reader(stream).iter_metadata()):  # the mission first, as a flight's
+            writer.add_metadata(meta.name, meta.metadata)
+        stream.seek(0)
+        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    assert Opcode.MESSAGE_INDEX not in {opcode for opcode, _, _ in top_level_records(copy.read_bytes())}
+    assert_same_load(load(copy, points=points), load(path, points=points))
+    data = bytearray(path.read_bytes())
+    index_at = [start for opcode, start, _ in top_level_records(bytes(data)) if opcode == Opcode.MESSAGE_INDEX]
+    for start in index_at[3:len(index_at) // 2:7]:  # the first pair's offset: one byte on
+        struct.pack_into("<Q", data, start + 9 + 6 + 8, struct.unpack_from("<Q", data, start + 9 + 6 + 8)[0] + 1)
+    damaged = tmp_path / "damaged_index.mcap"
+    damaged.write_bytes(bytes(data))
+    assert_same_load(load(damaged, points=points), load(path, points=points))
+
+
+def test_a_log_cut_inside_a_chunks_message_indexes_keeps_the_chunk(fly_log: tuple[Path, list[LogSample], dict],
+                                                                   tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """A crash while a chunk's message indexes were being written leaves the chunk whole: it is read."""
+    path = fly_log[0]
+    data = path.read_bytes()
+    records = top_level_records(data)
+    chunks = [k for k, (opcode, _, _) in enumerate(records) if opcode == Opcode.CHUNK]
+    k = chunks[len(chunks) // 2]
+    assert records[k + 1][0] == records[k + 2][0] == Opcode.MESSAGE_INDEX
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: records[k + 2][1] + 5])  # inside the chunk's second message index
+    before = tmp_path / "before.mcap"
+    before.write_bytes(data[: records[k][1] + 3])  # inside the chunk itself
+    for points in (None, 200):
+        assert_same_load(load(cut, points=points), walked(cut, points, monkeypatch))
+        assert len(load(cut, points=points).columns.t) > len(load(before, points=points).columns.t)
 
 
 def test_the_figures_texts_are_plain(fly_log: tuple[Path, list[LogSample], dict], tmp_path: Path,

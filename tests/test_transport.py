@@ -18,7 +18,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from offboard import cli
+from offboard import cli, review
 from offboard.fly import app, link, sitl
 from offboard.kernel.mavlink import codec, endpoint
 from offboard.kernel.mission import load
@@ -280,6 +280,23 @@ def test_a_lockstep_flight_without_the_spin_is_the_same_flight(tmp_path: Path, o
     result = asyncio.run(sitl.fly_in_sitl(m, None, DURATION, lockstep=True, log_path=tmp_path / "f.mcap",
                                           quiet=True))
     assert result.exit_code == 0 and figures(result) == figures(over_udp)
+
+
+@pytest.mark.slow
+def test_the_work_done_while_the_bridge_starts_changes_no_figure(tmp_path: Path, over_udp: app.FlightResult) -> None:
+    """`fly --sitl` imports the summary figure's plotting library while the bridge starts (``while_starting``):
+    it runs once, before the flight's log exists, and the flight is the reference's to the last bit."""
+    log = tmp_path / "f.mcap"
+    calls = []
+
+    def meanwhile() -> None:
+        calls.append(log.exists())
+        review.load_plotting()
+
+    m = load(None, DURATION)
+    result = asyncio.run(sitl.fly_in_sitl(m, None, DURATION, lockstep=True, log_path=log, quiet=True,
+                                          while_starting=meanwhile))
+    assert calls == [False] and result.exit_code == 0 and figures(result) == figures(over_udp)
 
 
 @pytest.mark.parametrize("value", ["-0.5", "soon", "2"])

@@ -11,7 +11,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, BinaryIO, Iterator, Protocol
 
 import numpy as np
 import orjson
@@ -81,31 +81,57 @@ def _chunk_records(body: memoryview) -> bytes:
     return records
 
 
-def scan(path: str | Path, keep: Callable[[int, int], bool] | None = None) -> Iterator[tuple[int, Any]]:
+class Selection(Protocol):
+    """Which messages :func:`scan` yields: ``keep(channel id, log time)`` asked of each message in file order, and
+    ``select(index)`` the same decisions for a whole chunk at once from its message index (channel id -> (log
+    time, offset) pairs, shape (n, 2)), as (offset, channel id, log time) rows of the kept messages in file
+    order. Both advance ``state`` (where in the file the selection is), which is set back when a chunk's index is
+    found wrong and the chunk walked instead."""
+
+    state: tuple[int, int, bool]
+
+    def __call__(self, channel_id: int, log_ns: int) -> bool: ...
+
+    def select(self, index: dict[int, NDArray[np.uint64]]) -> NDArray[np.uint64]: ...
+
+
+def scan(path: str | Path, keep: Selection | None = None) -> Iterator[tuple[int, Any]]:
     """Every schema, channel, message and metadata record of a log, front to back (over the indexes), chunk by chunk
     (each chunk's CRC checked), as (opcode, record); messages as (channel id, sequence, log time, publish time,
-    data) tuples, the rest as ``mcap.records``; with ``keep``, only the messages it takes by (channel id, log
-    time) (the others are skipped at their header, neither copied nor yielded). Raises :class:`_Cut` at the
+    data) tuples, the rest as ``mcap.records``; with ``keep``, only the messages it takes (the others are neither
+    copied nor yielded). A chunk followed by its message indexes whose channels are all known is read through
+    them, only the kept messages parsed; any other chunk is walked record by record. Raises :class:`_Cut` at the
     first record that is cut off or damaged (what a crash leaves: every complete chunk before it was yielded);
     returns at the footer followed by the closing magic."""
-    with open(path, "rb") as stream:  # one record in memory at a time
+    known: set[int] = set()  # the channel ids seen so far
+    pending: bytes | None = None  # a chunk's records, read once its message indexes (if any) are
+    index: dict[int, NDArray[np.uint64]] = {}
+    with open(path, "rb") as stream:  # one chunk in memory at a time
         size = os.fstat(stream.fileno()).st_size
         if stream.read(8) != MAGIC:
             raise _Cut("not an MCAP file (no magic)")
         while True:
-            head = stream.read(_RECORD_HEAD.size)
-            if len(head) < _RECORD_HEAD.size:
-                raise _Cut(f"the file ends at byte {size}, inside a record's header")
-            opcode, length = _RECORD_HEAD.unpack(head)
-            if stream.tell() + length > size:
-                raise _Cut(f"the file ends at byte {size}, inside a record of {length} bytes")
-            if opcode not in (Opcode.CHUNK, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA,
-                              Opcode.FOOTER):
-                stream.seek(length, os.SEEK_CUR)  # indexes, the summary: a streaming read has no use for them
+            try:
+                opcode, length, body = _next_record(stream, size, indexes=keep is not None)
+            except _Cut:
+                if pending is not None:  # the chunk is whole: the crash came after it
+                    yield from _inner(pending, keep, known)
+                raise
+            if pending is not None:
+                if opcode == Opcode.MESSAGE_INDEX and body is not None:
+                    channel_id, count = _INDEX_HEAD.unpack_from(body)
+                    index[channel_id] = np.frombuffer(body, "<u8", count // 8, _INDEX_HEAD.size).reshape(-1, 2)
+                    continue
+                yield from _chunk(pending, index, keep, known)
+                pending, index = None, {}
+            if body is None or opcode == Opcode.MESSAGE_INDEX:
                 continue
-            body = stream.read(length)
             if opcode == Opcode.CHUNK:
-                yield from _inner(_chunk_records(memoryview(body)), keep)
+                records = _chunk_records(memoryview(body))
+                if keep is None:
+                    yield from _inner(records, keep, known)
+                else:
+                    pending = records
             elif opcode == Opcode.METADATA:
                 yield opcode, _parse(Metadata, body)
             elif opcode == Opcode.FOOTER:
@@ -113,10 +139,56 @@ def scan(path: str | Path, keep: Callable[[int, int], bool] | None = None) -> It
                     raise _Cut(f"the file ends at byte {size}, inside its closing magic")
                 return
             else:
-                yield from _inner(head + body, keep)
+                yield from _inner(_RECORD_HEAD.pack(opcode, length) + body, keep, known)
 
 
-def _inner(records: bytes, keep: Callable[[int, int], bool] | None) -> Iterator[tuple[int, Any]]:
+_READ = (Opcode.CHUNK, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA, Opcode.FOOTER)
+_INDEX_HEAD = struct.Struct("<HI")  # a message index's channel id and the byte length of its pairs
+
+
+def _next_record(stream: BinaryIO, size: int, indexes: bool) -> tuple[int, int, bytes | None]:
+    """The next record's opcode, length and body: None for a record a streaming read skips (the chunk indexes, the
+    summary; the message indexes unless ``indexes``)."""
+    head = stream.read(_RECORD_HEAD.size)
+    if len(head) < _RECORD_HEAD.size:
+        raise _Cut(f"the file ends at byte {size}, inside a record's header")
+    opcode, length = _RECORD_HEAD.unpack(head)
+    if stream.tell() + length > size:
+        raise _Cut(f"the file ends at byte {size}, inside a record of {length} bytes")
+    if opcode not in _READ and not (indexes and opcode == Opcode.MESSAGE_INDEX):
+        stream.seek(length, os.SEEK_CUR)
+        return opcode, length, None
+    return opcode, length, stream.read(length)
+
+
+def _chunk(records: bytes, index: dict[int, NDArray[np.uint64]], keep: Selection | None,
+           known: set[int]) -> Iterator[tuple[int, Any]]:
+    """A chunk's records through its message index where it can be trusted (every channel in it already known,
+    every entry a message record inside the chunk with the entry's channel and log time), else walked."""
+    if keep is None or not index or not known.issuperset(index):
+        yield from _inner(records, keep, known)
+        return
+    messages = []
+    end = len(records)
+    state = keep.state
+    for offset, channel_id, log_ns in keep.select(index).tolist():
+        start = offset + _RECORD_HEAD.size
+        if start + _MESSAGE_HEAD.size > end:
+            break
+        opcode, length = _RECORD_HEAD.unpack_from(records, offset)
+        head = _MESSAGE_HEAD.unpack_from(records, start)
+        if opcode != Opcode.MESSAGE or start + length > end or head[0] != channel_id or head[2] != log_ns:
+            break
+        messages.append((*head, records[start + _MESSAGE_HEAD.size:start + length]))
+    else:
+        for message in messages:
+            yield Opcode.MESSAGE, message
+        return
+    keep.state = state  # an index that does not fit its chunk: walk it
+    yield from _inner(records, keep, known)
+
+
+def _inner(records: bytes, keep: Selection | None, known: set[int]) -> Iterator[tuple[int, Any]]:
     at, end = 0, len(records)
     while at < end:
         opcode, length = _RECORD_HEAD.unpack_from(records, at)
@@ -131,7 +203,9 @@ def _inner(records: bytes, keep: Callable[[int, int], bool] | None) -> Iterator[
         elif opcode == Opcode.SCHEMA:
             yield opcode, _parse(Schema, records[start:at])
         elif opcode == Opcode.CHANNEL:
-            yield opcode, _parse(Channel, records[start:at])
+            channel = _parse(Channel, records[start:at])
+            known.add(channel.id)
+            yield opcode, channel
 
 
 def read_stream(path: str | Path) -> StreamedLog:
@@ -247,6 +321,11 @@ class _Read:
     complete: bool
 
 
+def _rows(channel_id: int, pairs: NDArray[np.uint64]) -> NDArray[np.uint64]:
+    """A channel's message index as (offset, channel id, log time) rows."""
+    return np.column_stack((pairs[:, 1], np.full(len(pairs), channel_id, np.uint64), pairs[:, 0]))
+
+
 class _Grid:
     """Which messages a read keeps, by (channel id, log time): those of the topics read (``channels``), and with a
     ``step_ns`` only the records (their messages share a log time) on a grid of that step of flight time, and
@@ -266,6 +345,43 @@ class _Grid:
             if self._keep:
                 self._next_ns = log_ns + self.step_ns
         return self._keep or name == "/log"
+
+    @property
+    def state(self) -> tuple[int, int, bool]:
+        return self._next_ns, self._record_ns, self._keep
+
+    @state.setter
+    def state(self, state: tuple[int, int, bool]) -> None:
+        self._next_ns, self._record_ns, self._keep = state
+
+    def select(self, index: dict[int, NDArray[np.uint64]]) -> NDArray[np.uint64]:
+        """The decisions of ``__call__`` for a chunk's messages at once, from its message index: the kept ones as
+        (offset, channel id, log time) rows in file order (a record is a run of read messages, /log aside, with
+        one log time)."""
+        rows = [(name == "/log", _rows(cid, index[cid])) for cid, name in self.channels.items() if cid in index]
+        kept = [entries for is_log, entries in rows if is_log]
+        states = [entries for is_log, entries in rows if not is_log]
+        if states:
+            entries = np.concatenate(states)
+            entries = entries[np.argsort(entries[:, 0], kind="stable")]
+            kept.append(entries[self._records(entries[:, 2])] if self.step_ns else entries)
+        if not kept:
+            return np.zeros((0, 3), np.uint64)
+        entries = np.concatenate(kept)
+        return entries[np.argsort(entries[:, 0], kind="stable")]
+
+    def _records(self, times: NDArray[np.uint64]) -> NDArray[np.bool_]:
+        """Which of these messages (read, /log aside, in file order, by log time) lie in records on the grid."""
+        starts = np.flatnonzero(np.concatenate(([True], times[1:] != times[:-1])))
+        keep = np.empty(len(starts), bool)
+        for k, log_ns in enumerate(times[starts].tolist()):
+            if log_ns != self._record_ns:
+                self._record_ns = log_ns
+                self._keep = self._next_ns < 0 or log_ns >= self._next_ns
+                if self._keep:
+                    self._next_ns = log_ns + self.step_ns
+            keep[k] = self._keep
+        return np.repeat(keep, np.diff(np.append(starts, len(times))))
 
 
 def _read(path: Path, points: int | None) -> _Read:
