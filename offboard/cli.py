@@ -196,11 +196,12 @@ def cmd_fly(args: argparse.Namespace) -> int:
             result = run_flight(app.fly(m, url, load_url=args.load_connect, log_path=log_path, quiet=args.quiet,
                                         live=publish))
         else:
-            from offboard import review  # its plotting library loads while the bridge starts, on the other core
+            from offboard import review
 
+            plotting = review.preload_plotting()  # the summary figure's imports, while this process waits
             result = run_flight(sitl.fly_in_sitl(m, args.mission, overrides, lockstep=not args.realtime,
-                                                 log_path=log_path, quiet=args.quiet, live=publish, gcs=args.gcs,
-                                                 while_starting=review.load_plotting))
+                                                 log_path=log_path, quiet=args.quiet, live=publish, gcs=args.gcs))
+            plotting.join()
     emit_metrics(args, result.metrics, mission=m.name, exit_status=result.exit_code)
     if not args.quiet:  # the numbers first, the figure after (the vehicle is disarmed: nothing waits on it)
         console.summary(result.metrics)

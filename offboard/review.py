@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
@@ -60,9 +61,19 @@ def _figure(**kwargs: Any) -> Figure:
     return Figure(**kwargs)
 
 
-def load_plotting() -> None:
-    """Import what the figures draw with (about half a second), ahead of the first figure: `fly --sitl` does it
-    while the bridge starts, so that the summary figure after the flight does not wait for it."""
+def preload_plotting() -> threading.Thread:
+    """Start importing what the figures draw with (about a third of a second of CPU) on a worker thread, and
+    return it: `fly --sitl` starts it before the bridge, so that the import runs while this process waits (for
+    the bridge to bind, then through the pre-flight's real-time half second) and the summary figure after the
+    flight does not wait for it. The event loop's thread keeps reading the link meanwhile (a blocking import on
+    it would let the bridge's first HEARTBEAT arrive before the flight listens, and cost a second of waiting for
+    the next); an import the main thread needs meanwhile waits on Python's import lock."""
+    thread = threading.Thread(target=_import_plotting, name="preload-plotting", daemon=True)
+    thread.start()
+    return thread
+
+
+def _import_plotting() -> None:
     import matplotlib.backends.backend_agg  # noqa: F401  # savefig's canvas
     import matplotlib.figure  # noqa: F401
     import mpl_toolkits.mplot3d  # noqa: F401  # the "3d" projection

@@ -283,20 +283,48 @@ def test_a_lockstep_flight_without_the_spin_is_the_same_flight(tmp_path: Path, o
 
 
 @pytest.mark.slow
-def test_the_work_done_while_the_bridge_starts_changes_no_figure(tmp_path: Path, over_udp: app.FlightResult) -> None:
-    """`fly --sitl` imports the summary figure's plotting library while the bridge starts (``while_starting``):
-    it runs once, before the flight's log exists, and the flight is the reference's to the last bit."""
-    log = tmp_path / "f.mcap"
-    calls = []
-
-    def meanwhile() -> None:
-        calls.append(log.exists())
-        review.load_plotting()
-
+def test_the_plotting_imports_beside_the_flight_change_no_figure(tmp_path: Path, over_udp: app.FlightResult) -> None:
+    """`fly --sitl` imports the summary figure's plotting library on a worker thread while the bridge starts and
+    the flight begins: the flight is the reference's to the last bit."""
+    plotting = review.preload_plotting()
     m = load(None, DURATION)
-    result = asyncio.run(sitl.fly_in_sitl(m, None, DURATION, lockstep=True, log_path=log, quiet=True,
-                                          while_starting=meanwhile))
-    assert calls == [False] and result.exit_code == 0 and figures(result) == figures(over_udp)
+    result = asyncio.run(sitl.fly_in_sitl(m, None, DURATION, lockstep=True, log_path=tmp_path / "f.mcap",
+                                          quiet=True))
+    plotting.join(TIMEOUT_S)
+    assert not plotting.is_alive() and result.exit_code == 0 and figures(result) == figures(over_udp)
+
+
+def test_a_held_link_hands_its_first_subscriber_the_newest_of_each_kind() -> None:
+    """:meth:`link.Link.hold` (`fly --sitl` holds its link until the flight subscribes): what came meanwhile is
+    not lost; the first subscriber gets the newest message of each kind, oldest first (a fast type's values to
+    its handler), and then everything as it comes; a later subscriber gets only what comes after it."""
+    older = mav.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+
+    async def main() -> None:
+        lk = await link.Link.open("udpin:127.0.0.1:0", 1, 191)
+        assert lk.local is not None
+        lk.hold()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(frames_of(older, SAMPLE[1]), lk.local)
+            sock.sendto(frames_of(SAMPLE[3], SAMPLE[0]), lk.local)
+            while lk.stats.rx < 4:
+                await asyncio.sleep(0.001)
+            got: list[object] = []
+            positions: list[tuple[object, ...]] = []
+            lk.subscribe(lambda msg: got.append(msg.system_status if msg.get_type() == "HEARTBEAT" else msg.get_type()),
+                         {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: lambda values, *_: positions.append(values)})
+            assert got == ["STATUSTEXT", 4]  # the newer HEARTBEAT (status 4) only, after the text it followed
+            assert positions == [pytest.approx((1234, 1.0, -2.0, -3.5, 0.1, 0.2, -0.3), rel=1e-7)]  # float32
+            later: list[str] = []
+            lk.subscribe(lambda msg: later.append(msg.get_type()))
+            assert later == []
+            sock.sendto(frames_of(SAMPLE[0]), lk.local)
+            while len(later) < 1:
+                await asyncio.sleep(0.001)
+        assert got == ["STATUSTEXT", 4, 4] and later == ["HEARTBEAT"] and lk.stats.rx == 5
+        lk.close()
+
+    asyncio.run(asyncio.wait_for(main(), TIMEOUT_S))
 
 
 @pytest.mark.parametrize("value", ["-0.5", "soon", "2"])

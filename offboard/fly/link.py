@@ -195,6 +195,7 @@ class Link:
         self._key: bytes | None = None
         self._serial: _Serial | None = None
         self._callbacks: list[tuple[Callback, Mapping[int, FieldsCallback] | None]] = []
+        self._held: dict[tuple[int, int, int], mavlink.MAVLink_message] | None = None  # see hold()
         self.recorder: Recorder | None = None  # every frame in and out, e.g. a Tlog
         self.spin_s = 0.0  # lockstep: after a send, spin this long at most for the answer (see the module docstring)
         self._spinning: asyncio.Handle | None = None
@@ -301,16 +302,20 @@ class Link:
             if self.recorder is not None:
                 self.recorder.write(bytes(msg.get_msgbuf()))
             for callback, fields in list(self._callbacks):
-                try:
-                    handler = fields.get(msg.get_msgId()) if fields is not None else None
-                    if handler is not None:
-                        handler(FAST_TYPES[msg.get_msgId()].fields_of(msg), msg.get_srcSystem(),
-                                msg.get_srcComponent())
-                    else:
-                        callback(msg)
-                except Exception as exc:  # one subscriber's bug must not starve the others of telemetry
-                    self._failed(callback, msg.get_type(), exc)
+                self._hand(callback, fields, msg)
         return len(parsed.messages)
+
+    def _hand(self, callback: Callback, fields: Mapping[int, FieldsCallback] | None,
+              msg: mavlink.MAVLink_message) -> None:
+        """One message to one subscriber: a fast type's values to its handler, or the message."""
+        try:
+            handler = fields.get(msg.get_msgId()) if fields is not None else None
+            if handler is not None:
+                handler(FAST_TYPES[msg.get_msgId()].fields_of(msg), msg.get_srcSystem(), msg.get_srcComponent())
+            else:
+                callback(msg)
+        except Exception as exc:  # one subscriber's bug must not starve the others of telemetry
+            self._failed(callback, msg.get_type(), exc)
 
     def _failed(self, callback: Callback, kind: str, exc: Exception) -> None:
         self.stats.callback_errors += 1
@@ -326,8 +331,28 @@ class Link:
         if fields is not None and not set(fields) <= set(FAST_TYPES):
             raise LinkError(f"only fast types are handed out as values, not {sorted(set(fields) - set(FAST_TYPES))}")
         entry = (callback, fields)
+        held, self._held = self._held, None
+        if held is not None:
+            self._callbacks.remove((self._keep, None))
+            for msg in held.values():
+                self._hand(callback, fields, msg)
         self._callbacks.append(entry)
         return lambda: self._callbacks.remove(entry) if entry in self._callbacks else None
+
+    def hold(self) -> None:
+        """Keep the newest message of each kind (type and sender) received from now on until the next
+        :meth:`subscribe`, which is handed them first, oldest first. ``fly --sitl`` opens its link before the
+        bridge starts and subscribes once the bridge is bound: the bridge's first HEARTBEAT (it sends one a second)
+        may come in between, and would otherwise be lost, and the flight would wait a second for the next."""
+        if self._held is None:
+            self._held = {}
+            self._callbacks.append((self._keep, None))
+
+    def _keep(self, msg: mavlink.MAVLink_message) -> None:
+        assert self._held is not None, "held"
+        key = (msg.get_msgId(), msg.get_srcSystem(), msg.get_srcComponent())
+        self._held.pop(key, None)  # the newest of its kind, in the order the newest came
+        self._held[key] = msg
 
     async def messages(self, maxsize: int = 4096) -> AsyncIterator[mavlink.MAVLink_message]:
         """Every message received from now on; the oldest are dropped (and counted) if the reader lags."""

@@ -52,19 +52,15 @@ def bridge_command(mission_path: str | None, overrides: list[str], *, listen: st
 
 
 async def start_bridge(mission_path: str | None, overrides: list[str], port: int, lockstep: bool,
-                       stderr_path: Path, gcs: str | None = None,
-                       while_starting: Callable[[], object] | None = None) -> asyncio.subprocess.Process:
+                       stderr_path: Path, gcs: str | None = None) -> asyncio.subprocess.Process:
     """Start ``python -m sim_bridge`` sending to 127.0.0.1:port; return once it is bound. If it does not start
-    (a bad ``gcs`` URL, its port in use), the bridge's own error line is the reason. ``while_starting`` runs in
-    this process meanwhile, on the event loop's thread (nothing else is due before the bridge is bound)."""
+    (a bad ``gcs`` URL, its port in use), the bridge's own error line is the reason."""
     args = bridge_command(mission_path, overrides, connect=f"udpout:127.0.0.1:{port}", lockstep=lockstep,
                           gcs=gcs)
     stderr_path.parent.mkdir(parents=True, exist_ok=True)
     with open(stderr_path, "wb") as err:
         process = await asyncio.create_subprocess_exec(*args, stdout=asyncio.subprocess.PIPE, stderr=err)
     assert process.stdout is not None, "stdout is a pipe"
-    if while_starting is not None:
-        while_starting()
     try:
         line = await asyncio.wait_for(process.stdout.readline(), BRIDGE_START_TIMEOUT_S)
     except TimeoutError:
@@ -108,21 +104,20 @@ def lockstep_stale_s(m: mission_mod.Mission) -> float:
 async def fly_in_sitl(m: mission_mod.Mission, mission_path: str | None, overrides: list[str], *, lockstep: bool,
                       log_path: Path, quiet: bool = False,
                       live: Callable[[str, int, bytes], None] | None = None,
-                      gcs: str | None = None, while_starting: Callable[[], object] | None = None
-                      ) -> app.FlightResult:
+                      gcs: str | None = None) -> app.FlightResult:
     """Start the bridge (with a ground station's endpoint at ``gcs``), fly the mission against it over UDP, stop
-    the bridge (``live``: see :func:`app.fly`; ``while_starting``: see :func:`start_bridge`)."""
+    the bridge (``live``: see :func:`app.fly`)."""
     key = signing.key_of(m)  # the bridge reads the same file (it flies the same mission)
     spin_s = spin_bound_s() if lockstep else 0.0  # before anything starts: a bad value is bad input
     vehicle_link = await link.Link.open("udpin:127.0.0.1:0", m.link.system_id, m.link.component_id)
     assert vehicle_link.local is not None, "an open link is bound"
     vehicle_link.spin_s = spin_s
+    vehicle_link.hold()  # what the bridge sends between its ready line and the flight's subscription
     if key is not None:
         vehicle_link.enable_signing(key)
     stderr_path = log_path.with_suffix(".sitl.txt")
     try:
-        process = await start_bridge(mission_path, overrides, vehicle_link.local[1], lockstep, stderr_path, gcs,
-                                     while_starting)
+        process = await start_bridge(mission_path, overrides, vehicle_link.local[1], lockstep, stderr_path, gcs)
     except SitlError:
         vehicle_link.close()
         raise
