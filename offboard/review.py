@@ -63,11 +63,10 @@ def _figure(**kwargs: Any) -> Figure:
 
 def preload_plotting() -> threading.Thread:
     """Start importing what the figures draw with (about a third of a second of CPU) on a worker thread, and
-    return it: `fly --sitl` starts it before the bridge, so that the import runs while this process waits (for
-    the bridge to bind, then through the pre-flight's real-time half second) and the summary figure after the
-    flight does not wait for it. The event loop's thread keeps reading the link meanwhile (a blocking import on
-    it would let the bridge's first HEARTBEAT arrive before the flight listens, and cost a second of waiting for
-    the next); an import the main thread needs meanwhile waits on Python's import lock."""
+    return it: `fly --sitl` starts it before the bridge, so that the import runs while this process waits for
+    the bridge to bind, and the summary figure after the flight does not wait for it. The event loop's thread
+    keeps reading the link meanwhile (an import on it would hold up the flight's start, which follows the
+    bridge's ready line at once); an import the main thread needs meanwhile waits on Python's import lock."""
     thread = threading.Thread(target=_import_plotting, name="preload-plotting", daemon=True)
     thread.start()
     return thread

@@ -267,6 +267,10 @@ class Autopilot:
         """Lockstep gate: in offboard flight, and no setpoint yet answers the latest whole state sample."""
         return self.offboard_flight and self.setpoint_stamp_ms < self.telemetry_stamp_ms
 
+    def answered(self) -> bool:
+        """A setpoint has answered the latest whole state sample (its stamp echoed), in any phase."""
+        return 0 < self.telemetry_stamp_ms <= self.setpoint_stamp_ms
+
     def _default_periods(self, streams: StreamRates) -> dict[int, int]:
         steps_per_s = 1e6 / self.step_us
         periods = {}

@@ -46,8 +46,11 @@ Clocks. One step is 1/``autopilot.telemetry_hz`` (rounded to a whole microsecond
   acknowledgement was lost still starts on the sample of t = 0. With no such setpoint for
   ``autopilot.lockstep_timeout_s`` of wall time the bridge runs on by itself in real time (so a dead peer
   meets the offboard-loss failsafe), and goes back to lockstep at the next valid setpoint. Before the flight
-  starts (physics frozen at the initial state) and after it leaves OFFBOARD (hold, land) the clock is real
-  time. A run is then deterministic: the same mission and the same answers give the same states.
+  starts (physics frozen at the initial state), a step waits for the answer to the last one once the peer has
+  answered the one before (its setpoint stream before arming), but never beyond the wall clock's period: a peer
+  that streams sets the pace, one that does not (or does not echo the stamps) sees real time. After the flight
+  leaves OFFBOARD (hold, land) the clock is real time. A run is then deterministic: the same mission and the
+  same answers give the same states.
   Waiting for the answer (UDP): the bridge first spins, receiving without blocking in a tight loop, for at most
   ``SLUNGLOAD_LOCKSTEP_SPIN_S`` (default 2 ms, 0: off; :meth:`offboard.kernel.mavlink.endpoint.Port.spin`), which
   saves the selector's wake-up on every step, and only then sleeps in the event loop as above; each step still
@@ -204,6 +207,7 @@ class Bridge:
             self.gcs_stats, new_parser=self._new_parser, vet=lambda data: self._valid(data, self.gcs))
         self.local: tuple[str, int] | None = None
         self._answer: asyncio.Future[bool] | None = None
+        self._answered: Callable[[], bool] = lambda: True  # what releases _answer
         self._free_running = False
         self._stop: asyncio.Event | None = None
         self.min_tension_n = float("inf")
@@ -309,7 +313,7 @@ class Bridge:
             for msg in parsed.messages:
                 self._took(source, stats, autopilot.handle, msg)
             taken = len(parsed.messages)
-        if self._answer is not None and not self._answer.done() and not autopilot.awaiting_setpoint():
+        if self._answer is not None and not self._answer.done() and self._answered():
             self._answer.set_result(True)
         return taken
 
@@ -346,7 +350,7 @@ class Bridge:
     async def _wait_answer(self) -> bool:
         loop = asyncio.get_running_loop()
         answer: asyncio.Future[bool] = loop.create_future()
-        self._answer = answer
+        self._answer, self._answered = answer, lambda: not self.autopilot.awaiting_setpoint()
         deadline = loop.time() + self.mission.autopilot.lockstep_timeout_s
         every = max(RESEND_PERIODS * self.autopilot.dt, RESEND_MIN_S)
         timers: list[asyncio.TimerHandle] = []
@@ -368,6 +372,27 @@ class Bridge:
             timers[-1].cancel()
             self._answer = None
 
+    async def _answer_before(self, deadline: float) -> bool:
+        """Lockstep before the flight: the answer to this step's sample, waited for (spun for, then in the loop)
+        until deadline at most, the wall-clock time of the next step; True if it came."""
+        autopilot = self.autopilot
+        loop = asyncio.get_running_loop()
+        if self.api.spin(autopilot.answered, min(self.spin_s, max(0.0, deadline - loop.time()))):
+            return True
+        answer: asyncio.Future[bool] = loop.create_future()
+        self._answer, self._answered = answer, autopilot.answered
+
+        def late() -> None:
+            if not answer.done():
+                answer.set_result(False)
+
+        timer = loop.call_at(deadline, late)
+        try:
+            return await answer
+        finally:
+            timer.cancel()
+            self._answer = None
+
     def resend(self) -> None:
         """The latest step's frames again."""
         self.stats.resends += 1
@@ -387,6 +412,8 @@ class Bridge:
         dt = autopilot.dt
         deadline = loop.time()
         while not self._stop.is_set():
+            # before the flight, a peer that answered the last sample (its setpoint stream) sets the pace
+            preflight_lockstep = self.lockstep and autopilot.t0_k is None and autopilot.answered()
             self.step()
             if duration_s is not None and autopilot.t0_k is not None and autopilot.time_s >= duration_s - 1e-9:
                 break
@@ -402,6 +429,9 @@ class Bridge:
                 deadline = loop.time()
                 continue
             deadline += dt
+            if preflight_lockstep and await self._answer_before(deadline):
+                deadline = loop.time()
+                continue
             delay = deadline - loop.time()
             if delay < -STALL_RESET_S:
                 deadline = loop.time()

@@ -393,30 +393,30 @@ def test_a_bridge_that_connects_over_tcp_to_a_listening_app(tmp_path: Path, over
 
 
 class GroundStation(threading.Thread):
-    """pymavlink's mavutil on the bridge's GCS port, as MAVProxy would be (``udpout:``, system 255, which the
-    default mission serves): heartbeats at 5 Hz, everything heard kept. Once it sees the vehicle armed, it asks for
-    AUTOPILOT_VERSION, and sends a disarm as system 42 (which no mission serves)."""
+    """pymavlink's mavutil listening on a port (``udpin:``, as QGroundControl listens on 14550; system 255, which
+    the default mission serves) for the bridge's GCS endpoint (``udpout:`` to it, from the bridge's first step),
+    everything heard kept until stopped and then silent for 0.2 s (what was sent is all read). Once it sees the
+    vehicle armed, it asks for AUTOPILOT_VERSION, and sends a disarm as system 42 (which no mission serves)."""
 
     def __init__(self, port: int) -> None:
         super().__init__(daemon=True)
-        self.gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+        self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
         self.heard: list[mav.MAVLink_message] = []
         self.stop = threading.Event()
         self.asked = False
 
     def run(self) -> None:
         while not self.stop.is_set():
-            self.gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
             while (msg := self.gcs.recv_match(blocking=True, timeout=0.2)) is not None:
                 self.heard.append(msg)
                 if not self.asked and msg.get_type() == "HEARTBEAT" and msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
                     self.asked = True
+                    self.gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                mav.MAV_STATE_ACTIVE)
                     self.gcs.mav.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
                                                    mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
                     self.gcs.write(mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0,
                                                                     0, 0, 0, 0, 0).pack(mav.MAVLink(None, 42, 190)))
-                if self.stop.is_set():
-                    break
         self.gcs.close()
 
     def of_type(self, kind: str) -> list[mav.MAVLink_message]:
@@ -432,7 +432,7 @@ def free_udp_port() -> int:
 @pytest.mark.slow
 def test_a_ground_station_watches_the_flight_without_changing_it(tmp_path: Path,
                                                                  over_udp: app.FlightResult) -> None:
-    """``fly --sitl`` with the bridge's GCS endpoint open (``gcs=udpin:...``) and a pymavlink peer on it: the
+    """``fly --sitl`` with the bridge's GCS endpoint open (``gcs=udpout:...``) and a pymavlink peer on it: the
     peer hears the autopilot's HEARTBEAT and the vehicle's position telemetry through the flight; its request is
     answered to it alone, its disarm as system 42 is refused (not served) and told; the acknowledgements of the
     app's commands stay the app's; and the flight's figures are unchanged."""
@@ -442,7 +442,7 @@ def test_a_ground_station_watches_the_flight_without_changing_it(tmp_path: Path,
     m = load(None, DURATION)
     try:
         result = asyncio.run(sitl.fly_in_sitl(m, None, DURATION, lockstep=True, log_path=tmp_path / "gcs.mcap",
-                                              quiet=True, gcs=f"udpin:127.0.0.1:{port}"))
+                                              quiet=True, gcs=f"udpout:127.0.0.1:{port}"))
     finally:
         station.stop.set()
         station.join(TIMEOUT_S)
@@ -451,7 +451,10 @@ def test_a_ground_station_watches_the_flight_without_changing_it(tmp_path: Path,
     assert beats and beats[0].autopilot == mav.MAV_AUTOPILOT_PX4
     assert any(hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED for hb in beats) and station.asked
     stamps = [p.time_boot_ms for p in station.of_type("LOCAL_POSITION_NED")]
-    assert stamps == sorted(stamps) and stamps[-1] - stamps[0] >= FLIGHT_S * 1000  # through the flight, in order
+    app_tlog = mavutil.mavlink_connection(str(tmp_path / "gcs.tlog"), dialect="common")
+    app_stamps = {p.time_boot_ms for p in iter(lambda: app_tlog.recv_match(type="LOCAL_POSITION_NED"), None)}
+    app_tlog.close()
+    assert stamps == sorted(stamps) and app_stamps <= set(stamps)  # in order, and every state the app flew on
     assert any("not served" in t.text for t in station.of_type("STATUSTEXT"))
     acks = station.of_type("COMMAND_ACK")
     assert [a.command for a in acks] == [mav.MAV_CMD_REQUEST_MESSAGE] and acks[0].target_system == 255
