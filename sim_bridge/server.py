@@ -156,13 +156,15 @@ class FaultInjector:
 @dataclass
 class BridgeStats:
     """Counters: messages received, datagrams sent, frames dropped as unparsable, lockstep waits that ran out,
-    telemetry re-sent in lockstep, datagrams from addresses other than the peer's, frames without a valid
-    signature (with signing on)."""
+    steps before the flight that the peer's answer released (lockstep before arming), telemetry re-sent in
+    lockstep, datagrams from addresses other than the peer's, frames without a valid signature (with signing
+    on)."""
 
     rx: int = 0
     tx_datagrams: int = 0
     drops: int = 0
     lockstep_timeouts: int = 0
+    preflight_answered: int = 0
     resends: int = 0
     strangers: int = 0
     unauthenticated: int = 0
@@ -430,6 +432,7 @@ class Bridge:
                 continue
             deadline += dt
             if preflight_lockstep and await self._answer_before(deadline):
+                self.stats.preflight_answered += 1
                 deadline = loop.time()
                 continue
             delay = deadline - loop.time()
@@ -452,7 +455,8 @@ class Bridge:
         return {"sitl": "done", "flight_time_s": round(ap.time_s, 9), "steps": ap.k, "armed": ap.armed,
                 "mode": ap.mode_name, "failsafe": ap.failsafe, "rx": self.stats.rx,
                 "tx_datagrams": self.stats.tx_datagrams, "drops": self.stats.drops,
-                "lockstep_timeouts": self.stats.lockstep_timeouts, "resends": self.stats.resends,
+                "lockstep_timeouts": self.stats.lockstep_timeouts,
+                "preflight_answered": self.stats.preflight_answered, "resends": self.stats.resends,
                 "strangers": self.stats.strangers, "unauthenticated": self.stats.unauthenticated,
                 "untrusted_commands": ap.untrusted_commands, "signed": self._key is not None,
                 "min_tension_n": None if self.min_tension_n == float("inf") else self.min_tension_n,

@@ -261,13 +261,15 @@ def over_udp(tmp_path_factory: pytest.TempPathFactory) -> app.FlightResult:
 @pytest.mark.slow
 def test_a_lockstep_flight_over_tcp_is_the_flight_over_udp(tmp_path: Path, over_udp: app.FlightResult) -> None:
     """The app connects (``tcp:``) to the bridge's process listening on TCP (``tcpin:``): the flight repeats the
-    UDP one to the last bit (lockstep is deterministic), with no frame dropped from the stream."""
+    UDP one to the last bit (lockstep is deterministic), with no frame dropped from the stream; before the flight,
+    the app's answers released the bridge's steps (lockstep before arming)."""
     with bridge("--listen", "tcpin:127.0.0.1:0") as ready:
         result = fly_over(f"tcp:127.0.0.1:{ready['port']}", tmp_path / "tcp.mcap")
     assert result.exit_code == 0 and result.failsafe is None
     assert figures(result) == figures(over_udp)
     done = ready["done"]
     assert done["drops"] == 0 and done["lockstep_timeouts"] == 0 and done["rx"] > FLIGHT_S * 250
+    assert done["preflight_answered"] > 0
 
 
 @pytest.mark.slow
