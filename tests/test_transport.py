@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import socket
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -18,7 +21,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from offboard import cli, review
+from offboard import cli
 from offboard.fly import app, link, sitl
 from offboard.kernel.mavlink import codec, endpoint
 from offboard.kernel.mission import load
@@ -286,14 +289,17 @@ def test_a_lockstep_flight_without_the_spin_is_the_same_flight(tmp_path: Path, o
 
 @pytest.mark.slow
 def test_the_plotting_imports_beside_the_flight_change_no_figure(tmp_path: Path, over_udp: app.FlightResult) -> None:
-    """`fly --sitl` imports the summary figure's plotting library on a worker thread while the bridge starts and
-    the flight begins: the flight is the reference's to the last bit."""
-    plotting = review.preload_plotting()
-    m = load(None, DURATION)
-    result = asyncio.run(sitl.fly_in_sitl(m, None, DURATION, lockstep=True, log_path=tmp_path / "f.mcap",
-                                          quiet=True))
-    plotting.join(TIMEOUT_S)
-    assert not plotting.is_alive() and result.exit_code == 0 and figures(result) == figures(over_udp)
+    """`slungload fly` (a fresh process, where matplotlib is not yet imported) imports the summary figure's plotting
+    library on a worker thread while the bridge starts and the flight begins: the flight is the reference's to the
+    last bit, and the figure is drawn."""
+    metrics, log = tmp_path / "m.json", tmp_path / "f.mcap"
+    overrides = [arg for assignment in DURATION for arg in ("--set", assignment)]
+    done = subprocess.run([sys.executable, "-m", "offboard.cli", "fly", *overrides, "--quiet", "--metrics",
+                           str(metrics), "--log", str(log)], capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert done.returncode == 0, done.stderr
+    flown = json.loads(metrics.read_text())
+    assert {k: flown[k] for k in figures(over_udp)} == json.loads(json.dumps(figures(over_udp)))
+    assert log.with_suffix(".png").stat().st_size > 0
 
 
 def test_a_held_link_hands_its_first_subscriber_the_newest_of_each_kind() -> None:
