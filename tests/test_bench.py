@@ -23,7 +23,8 @@ def test_bench_measures_every_part_and_writes_them_as_json(tmp_path: Path, capsy
     data = json.loads(out.read_text())
     names = [f["name"] for f in data["figures"]]
     assert any(n.startswith("one control sample") for n in names) and any(n.startswith("a bridge step") for n in names)
-    assert len(names) == 6 and data["machine"]
+    assert len(names) == 8 and data["machine"]
+    assert names[0].startswith("the machine's pace") and names[-2].startswith("the machine's pace")
     *parts, memory = data["figures"]
     for figure in parts:
         assert math.isfinite(figure["median"]) and 0 < figure["median"] <= figure["p99"], figure

@@ -16,7 +16,9 @@ the median and the 99th percentile over many calls after a warm-up; whole runs a
 - peak memory (MB) of this process (``getrusage``) and of the largest process the whole runs were (VmHWM read
   from /proc while they run: a child's ru_maxrss would start at this process's size);
 - the comparison of docs/comparison.md (:mod:`offboard.sim.comparison`): four controllers on four scenarios, the
-  contract's figures of each run and its RMS error over the paper's controller's, with the wall time it took.
+  contract's figures of each run and its RMS error over the paper's controller's, with the wall time it took;
+- the machine's pace: a fixed piece of plain Python work, timed first and last, so that a table read later says
+  whether its minute was a fast or a slow one (a shared machine's speed can swing by 2x from minute to minute).
 
 ``--parts-only`` measures the per-call figures and this process's peak memory alone.
 """
@@ -77,6 +79,22 @@ def time_calls(call: Callable[[], object], calls: int) -> np.ndarray:
         call()
         out[k] = clock() - start
     return out
+
+
+def _reference_work() -> float:
+    """A fixed piece of plain Python (float arithmetic, a dict, a loop): the kind of work most of a control
+    period's Python is, and nothing of this project's, so its time follows the machine's speed alone."""
+    total, last = 0.0, {}
+    for i in range(64):
+        total += (i * 0.5) ** 0.5
+        last[i & 7] = total
+    return total + len(last)
+
+
+def machine_pace(calls: int, when: str) -> Figure:
+    """The time of :func:`_reference_work` now (``when``: at which point of the run)."""
+    return per_call(f"the machine's pace: fixed Python work, {when}", time_calls(_reference_work, calls),
+                    "compare runs by this row first")
 
 
 def per_call(name: str, seconds: np.ndarray, note: str = "") -> Figure:
@@ -239,17 +257,17 @@ def run(mission: str, overrides: list[str], calls: int = 20000, whole: bool = Tr
     """Every figure of the table, for the mission file ``mission`` with ``overrides`` (``--set`` items); without
     ``whole`` only the per-call figures and this process's peak memory."""
     m = mission_mod.load(mission, overrides)
-    figures = control_sample(m, calls)
+    figures = [machine_pace(calls, "first"), *control_sample(m, calls)]
     figures += [plant_step(m, calls), bridge_step(m, calls), log_record(min(calls, 15000))]
     if not whole:
-        return figures + peak_memory(None)
+        return figures + [machine_pace(calls, "last"), *peak_memory(None)]
     flight_s, sets = m.sim.duration_s, [item for o in overrides for item in ("--set", o)]
     runs = [whole_run(f"sim, {flight_s:g} s (continuous)", ["sim", mission, *sets], flight_s),
             whole_run(f"sim --rate 250, {flight_s:g} s", ["sim", mission, "--rate", "250", *sets], flight_s),
             whole_run(f"fly --sitl --lockstep, {flight_s:g} s", ["fly", mission, "--sitl", "--lockstep", *sets],
                       flight_s)]
     figures += [figure for figure, _ in runs] + comparison_figures()
-    return figures + peak_memory([peak for _, peak in runs])
+    return figures + [machine_pace(calls, "last"), *peak_memory([peak for _, peak in runs])]
 
 
 def machine() -> str:
