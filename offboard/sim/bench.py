@@ -82,8 +82,8 @@ def time_calls(call: Callable[[], object], calls: int) -> np.ndarray:
 
 
 def _reference_work() -> float:
-    """A fixed piece of plain Python (float arithmetic, a dict, a loop): the kind of work most of a control
-    period's Python is, and nothing of this project's, so its time follows the machine's speed alone."""
+    """A fixed piece of plain Python (float arithmetic, a dict, a loop), nothing of this project's: its time
+    follows the interpreter's speed on this machine now, and no change to the project moves it."""
     total, last = 0.0, {}
     for i in range(64):
         total += (i * 0.5) ** 0.5
